@@ -1,0 +1,647 @@
+"""Image I/O of the capture path (OpenImageIO + numpy): read photos, write and read maps.
+
+Reading photos (:func:`read_image`)
+-----------------------------------
+Any format OpenImageIO reads (JPEG, PNG 8/16, TIFF, EXR, HDR, WebP, ...; see
+:func:`list_readable_extensions`). The result is always ``(H, W, 3)`` float32 linear sRGB:
+
+* EXIF orientation is applied (the array is what a viewer shows);
+* alpha is dropped; grey (with or without alpha) becomes RGB; CMYK JPEGs come out as RGB
+  (libjpeg's Adobe-inverted CMYK, converted by OIIO with ``R = (1 - C)(1 - K)`` etc.: there is no
+  colour management engine here, so a CMYK ICC profile is not applied);
+* 8/16-bit files are sRGB-encoded unless the file states another colour space, in this order:
+  ICC profile (identified by its colorants, see :func:`~surfacenet_cli.colorspace.colourspace_from_icc`),
+  ``Exif:ColorSpace == 2`` (Adobe RGB, as some cameras write it), the file's colour-space
+  attribute (``oiio:ColorSpace``, e.g. a PNG ``gAMA`` of 1.0 means linear). An unrecognised ICC
+  profile is treated as sRGB. Display P3, Adobe RGB (1998), ProPhoto RGB and BT.2020 files are
+  converted to linear sRGB; wide-gamut colours then fall outside [0, 1] and are kept;
+* float files (EXR, HDR, float TIFF) are linear sRGB; NaN or infinite values are an error (a photo
+  with them is damaged; silently replacing them would hide it).
+
+Before any pixel is decoded the header is checked against ``max_pixels`` (a decompression-bomb
+guard, default :data:`DEFAULT_MAX_PIXELS`, overridable by the environment variable
+:data:`MAX_PIXELS_ENV`) and against :data:`MIN_SIDE`. Every failure raises
+:class:`~surfacenet_cli.errors.ImageReadError` whose message names the file and the problem.
+
+Writing maps (:func:`write_map`)
+--------------------------------
+One map per file, encoded as :mod:`surfacenet_cli.conventions` specifies, in one of the
+:data:`FORMATS`. Files are written atomically: a hidden temporary file in the target folder,
+fsync, then ``os.replace``; a reader never sees a partial file and a failure leaves any existing
+file untouched. :func:`read_map` inverts :func:`write_map`.
+
+numpy only: this module never imports torch.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import OpenImageIO as oiio
+
+from . import __version__
+from .colorspace import (
+    colourspace_from_icc,
+    colourspace_from_name,
+    linear_to_srgb,
+    srgb_to_linear,
+    to_linear_srgb,
+)
+from .conventions import DEFAULT_NORMAL_CONVENTION, NORMAL_CONVENTIONS, map_spec
+from .errors import ImageReadError, ImageWriteError, InputError
+
+__all__ = [
+    "DEFAULT_MAX_PIXELS",
+    "MAX_PIXELS_ENV",
+    "MIN_SIDE",
+    "FileFormat",
+    "FORMATS",
+    "get_format",
+    "list_readable_extensions",
+    "is_readable_image",
+    "max_pixels_limit",
+    "read_image",
+    "read_pixels",
+    "read_metadata",
+    "encode_map",
+    "decode_map",
+    "write_map",
+    "read_map",
+]
+
+#: Largest photo :func:`read_image` decodes by default (width * height).
+DEFAULT_MAX_PIXELS = 16384 * 16384
+#: Environment variable overriding :data:`DEFAULT_MAX_PIXELS` (a positive integer).
+MAX_PIXELS_ENV = "SURFACENET_MAX_PIXELS"
+#: Smallest accepted side of a photo, in pixels.
+MIN_SIDE = 16
+
+_FLOAT_TYPES = (oiio.BASETYPE.HALF, oiio.BASETYPE.FLOAT, oiio.BASETYPE.DOUBLE)
+# Pseudo-formats OIIO lists that are not image files one would scan a folder for.
+_NOT_IMAGE_FORMATS = {"null", "term"}
+
+
+# --- formats ----------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class FileFormat:
+    """One output format of :func:`write_map`.
+
+    Attributes:
+        name: the registry key (``--format`` value).
+        extension: file extension written, without the dot.
+        writer: OpenImageIO format name of the writer.
+        pixel_type: OIIO pixel type: ``uint8``, ``uint16`` (integer files: encoded values),
+            ``half`` or ``float`` (float files: linear values, raw normals).
+        compression: OIIO ``compression`` attribute, or None for the writer's default.
+        custom_metadata: whether the format keeps arbitrary ``surfacenet:*`` attributes; if not
+            (TIFF), they are stored as JSON in ``ImageDescription``.
+        description: one line for help texts.
+    """
+
+    name: str
+    extension: str
+    writer: str
+    pixel_type: str
+    compression: str | None
+    custom_metadata: bool
+    description: str
+
+    @property
+    def integer(self) -> bool:
+        return self.pixel_type in ("uint8", "uint16")
+
+    @property
+    def max_code(self) -> int:
+        """Largest integer code (255 or 65535); only for integer formats."""
+        return {"uint8": 255, "uint16": 65535}[self.pixel_type]
+
+
+FORMATS: dict[str, FileFormat] = {
+    f.name: f
+    for f in (
+        FileFormat("png", "png", "png", "uint8", None, True, "8-bit PNG"),
+        FileFormat("png16", "png", "png", "uint16", None, True, "16-bit PNG"),
+        FileFormat("tiff", "tif", "tiff", "uint16", "zip", False, "16-bit TIFF, zip compression"),
+        FileFormat("exr", "exr", "openexr", "half", "zip", True, "OpenEXR, half float, zip compression"),
+        FileFormat("exr32", "exr", "openexr", "float", "zip", True, "OpenEXR, 32-bit float, zip compression"),
+    )
+}
+
+# Extensions each writer accepts for a target path (the format's own first).
+_WRITER_EXTENSIONS = {"png": ("png",), "tiff": ("tif", "tiff"), "openexr": ("exr",)}
+
+
+def get_format(name: str) -> FileFormat:
+    """The :data:`FORMATS` entry ``name``; raises ``ValueError`` listing the valid names."""
+    try:
+        return FORMATS[name]
+    except KeyError:
+        raise ValueError(f"unknown format {name!r}; valid formats: {', '.join(FORMATS)}") from None
+
+
+def list_readable_extensions() -> tuple[str, ...]:
+    """Lower-case file extensions (no dot) of every image format this OpenImageIO build reads."""
+    exts = set()
+    for entry in oiio.get_string_attribute("extension_list").split(";"):
+        fmt, _, names = entry.partition(":")
+        if fmt in _NOT_IMAGE_FORMATS:
+            continue
+        exts.update(e.lower() for e in names.split(",") if e)
+    return tuple(sorted(exts))
+
+
+def is_readable_image(path: str | os.PathLike) -> bool:
+    """Whether ``path`` has the extension of a readable image format (the file is not opened)."""
+    ext = os.path.splitext(os.fspath(path))[1].lstrip(".").lower()
+    return ext in _readable_extension_set()
+
+
+_READABLE: frozenset[str] | None = None
+
+
+def _readable_extension_set() -> frozenset[str]:
+    global _READABLE
+    if _READABLE is None:
+        _READABLE = frozenset(list_readable_extensions())
+    return _READABLE
+
+
+# --- reading ----------------------------------------------------------------------------------------
+
+
+def max_pixels_limit(max_pixels: int | None = None) -> int:
+    """The pixel limit in force: ``max_pixels`` if given, else ``$SURFACENET_MAX_PIXELS``, else default.
+
+    Raises :class:`InputError` if the environment variable is not a positive integer.
+    """
+    if max_pixels is not None:
+        return int(max_pixels)
+    raw = os.environ.get(MAX_PIXELS_ENV)
+    if raw is None or raw.strip() == "":
+        return DEFAULT_MAX_PIXELS
+    try:
+        value = int(raw.replace("_", ""))
+    except ValueError:
+        value = 0
+    if value <= 0:
+        raise InputError(f"{MAX_PIXELS_ENV}={raw!r} is not a positive integer")
+    return value
+
+
+def _one_line(text: str) -> str:
+    return "; ".join(line.strip() for line in text.splitlines() if line.strip()) or "unknown error"
+
+
+def _check_file(path: str) -> None:
+    if not os.path.exists(path):
+        raise ImageReadError(f"{path}: no such file")
+    if os.path.isdir(path):
+        raise ImageReadError(f"{path}: is a folder, not an image file")
+    if os.path.getsize(path) == 0:
+        raise ImageReadError(f"{path}: empty file (0 bytes)")
+
+
+def _open(path: str) -> oiio.ImageInput:
+    _check_file(path)
+    oiio.geterror()  # drop any stale global error so the message below is about this file
+    inp = oiio.ImageInput.open(path)
+    if inp is None:
+        reason = oiio.geterror()
+        if "could not find a format reader" in reason:
+            ext = os.path.splitext(path)[1] or "(no extension)"
+            raise ImageReadError(f"{path}: unsupported image format {ext}")
+        if not os.access(path, os.R_OK):
+            raise ImageReadError(f"{path}: permission denied")
+        raise ImageReadError(f"{path}: not a readable image ({_one_line(reason)})")
+    return inp
+
+
+def _read_channels(inp: oiio.ImageInput, path: str, chbegin: int, chend: int) -> np.ndarray:
+    """Decode channels [chbegin, chend) of subimage 0 as float32 (integers normalised to [0, 1])."""
+    data = inp.read_image(0, 0, chbegin, chend, "float")
+    # OIIO hands back what it decoded of a truncated JPEG and only flags the error.
+    if data is None or inp.has_error:
+        raise ImageReadError(f"{path}: corrupt or truncated image ({_one_line(inp.geterror())})")
+    data = np.asarray(data, dtype=np.float32)
+    if data.ndim == 2:
+        data = data[:, :, None]
+    return data
+
+
+def _colour_channels(spec: oiio.ImageSpec) -> list[int]:
+    """Indices of the R, G, B channels (grey: the grey channel three times)."""
+    names = [n.upper() for n in spec.channelnames]
+    if all(c in names for c in "RGB"):
+        return [names.index(c) for c in "RGB"]
+    colour = [i for i in range(spec.nchannels) if i != spec.alpha_channel]
+    if len(colour) >= 3:
+        return colour[:3]
+    return [colour[0] if colour else 0] * 3
+
+
+def _source_colourspace(spec: oiio.ImageSpec) -> str:
+    """Registry name of the colour space an integer file's pixels are encoded in."""
+    icc = spec.getattribute("ICCProfile")
+    if icc is not None:
+        found = colourspace_from_icc(bytes(np.asarray(icc, dtype=np.uint8)))
+        if found is not None:
+            return found
+    if spec.get_int_attribute("Exif:ColorSpace", 1) == 2:
+        return "Adobe RGB (1998)"
+    named = spec.get_string_attribute("oiio:ColorSpace", "")
+    return (colourspace_from_name(named) if named else None) or "sRGB"
+
+
+def _orient(a: np.ndarray, orientation: int) -> np.ndarray:
+    """Apply EXIF orientation ``orientation`` (1-8) to an (H, W, C) array: stored -> displayed."""
+    if orientation == 2:
+        return a[:, ::-1]
+    if orientation == 3:
+        return a[::-1, ::-1]
+    if orientation == 4:
+        return a[::-1]
+    if orientation == 5:
+        return a.transpose(1, 0, 2)
+    if orientation == 6:
+        return np.rot90(a, -1)
+    if orientation == 7:
+        return a[::-1, ::-1].transpose(1, 0, 2)
+    if orientation == 8:
+        return np.rot90(a, 1)
+    return a
+
+
+def read_image(path: str | os.PathLike, *, max_pixels: int | None = None) -> np.ndarray:
+    """Read a photo as linear sRGB.
+
+    Args:
+        path: any image file OpenImageIO reads.
+        max_pixels: largest accepted width * height, checked on the header before decoding;
+            None: ``$SURFACENET_MAX_PIXELS`` or :data:`DEFAULT_MAX_PIXELS`.
+
+    Returns:
+        ``(H, W, 3)`` float32, C-contiguous, linear sRGB, in display orientation. Integer files
+        give [0, 1] for sRGB sources; wide-gamut sources and float files may leave [0, 1].
+
+    Raises:
+        ImageReadError: missing, empty, unreadable, unsupported, truncated or corrupt file;
+            side below :data:`MIN_SIDE`; more than ``max_pixels`` pixels; NaN or infinite values.
+            The message names the file and the problem.
+        InputError: ``$SURFACENET_MAX_PIXELS`` is malformed.
+    """
+    p = os.fspath(path)
+    limit = max_pixels_limit(max_pixels)
+    inp = _open(p)
+    try:
+        spec = inp.spec()
+        w, h = spec.width, spec.height
+        if spec.depth > 1:
+            raise ImageReadError(f"{p}: volume images ({w}x{h}x{spec.depth}) are not supported")
+        if w * h > limit:
+            raise ImageReadError(
+                f"{p}: {w}x{h} pixels is over the limit of {limit} pixels (set {MAX_PIXELS_ENV} to raise it)"
+            )
+        if min(w, h) < MIN_SIDE:
+            raise ImageReadError(f"{p}: {w}x{h} pixels is too small; the minimum side is {MIN_SIDE} px")
+        channels = _colour_channels(spec)
+        lo, hi = min(channels), max(channels) + 1
+        data = _read_channels(inp, p, lo, hi)
+        is_float = spec.format.basetype in _FLOAT_TYPES
+        source = "linear sRGB" if is_float else _source_colourspace(spec)
+        orientation = spec.get_int_attribute("Orientation", 1)
+    finally:
+        inp.close()
+
+    rgb = data[:, :, [c - lo for c in channels]]
+    if is_float:
+        bad = int(np.count_nonzero(~np.isfinite(rgb)))
+        if bad:
+            raise ImageReadError(f"{p}: contains {bad} NaN or infinite values")
+    rgb = to_linear_srgb(rgb, source)
+    return np.ascontiguousarray(_orient(rgb, orientation), dtype=np.float32)
+
+
+def read_pixels(path: str | os.PathLike) -> np.ndarray:
+    """The stored pixel values of any image, undecoded: ``(H, W, C)`` float32, all channels.
+
+    Integer files are normalised to [0, 1] (code / max code); no colour decoding, no orientation.
+    For data files (ground-truth maps, strips) whose encoding the caller knows.
+
+    Raises:
+        ImageReadError: as :func:`read_image` (no size limits).
+    """
+    p = os.fspath(path)
+    inp = _open(p)
+    try:
+        return _read_channels(inp, p, 0, inp.spec().nchannels)
+    finally:
+        inp.close()
+
+
+def _metadata_from_spec(spec: oiio.ImageSpec) -> dict[str, Any]:
+    meta: dict[str, Any] = {}
+    description = spec.get_string_attribute("ImageDescription", "")
+    if description.startswith("{"):
+        try:
+            stored = json.loads(description)
+        except ValueError:
+            stored = None
+        if isinstance(stored, dict) and isinstance(stored.get("surfacenet"), dict):
+            meta.update(stored["surfacenet"])
+    for attr in spec.extra_attribs:
+        if attr.name.startswith("surfacenet:") or attr.name == "Software":
+            meta[attr.name] = attr.value
+    return meta
+
+
+def read_metadata(path: str | os.PathLike) -> dict[str, Any]:
+    """``Software`` and every ``surfacenet:*`` attribute of a file (from TIFF's JSON description too)."""
+    p = os.fspath(path)
+    inp = _open(p)
+    try:
+        return _metadata_from_spec(inp.spec())
+    finally:
+        inp.close()
+
+
+# --- map encodings ----------------------------------------------------------------------------------
+
+
+def _check_convention(normal_convention: str) -> None:
+    if normal_convention not in NORMAL_CONVENTIONS:
+        raise ValueError(
+            f"unknown normal convention {normal_convention!r}; valid: {', '.join(NORMAL_CONVENTIONS)}"
+        )
+
+
+def _as_map_array(map_name: str, values: np.ndarray) -> np.ndarray:
+    spec = map_spec(map_name)
+    a = np.array(values, dtype=np.float32)  # a copy: encoding works in place
+    if a.ndim == 2 and spec.channels == 1:
+        a = a[:, :, None]
+    if a.ndim != 3 or a.shape[2] != spec.channels:
+        raise ValueError(f"{map_name} map must be (H, W, {spec.channels}), got shape {np.shape(values)}")
+    return a
+
+
+def encode_map(map_name: str, values: np.ndarray, *, integer: bool,
+               normal_convention: str = DEFAULT_NORMAL_CONVENTION) -> tuple[np.ndarray, str]:
+    """In-memory map values -> file values and the name of their encoding.
+
+    Args:
+        map_name: one of ``conventions.MAP_NAMES``.
+        values: ``(H, W, C)`` float32 in the in-memory convention (roughness may be ``(H, W)``).
+        integer: encode for an 8/16-bit file (values in [0, 1], clipped) or for a float file.
+        normal_convention: ``directx`` flips the normal's Y.
+
+    Returns:
+        ``(H, W, C)`` float32 file values and the encoding (``srgb``, ``linear``, ``normal`` =
+        (n + 1) / 2, or ``normal_xyz`` = raw XYZ).
+    """
+    _check_convention(normal_convention)
+    spec = map_spec(map_name)
+    a = _as_map_array(map_name, values)
+    if map_name == "normal" and normal_convention == "directx":
+        a[:, :, 1] *= -1
+    if not integer:
+        return a, spec.float_encoding
+    encoding = spec.integer_encoding
+    if encoding == "srgb":
+        a = linear_to_srgb(np.clip(a, 0.0, 1.0))
+    elif encoding == "normal":
+        a = (a + 1.0) * 0.5
+    return np.clip(a, 0.0, 1.0), encoding
+
+
+def decode_map(map_name: str, stored: np.ndarray, encoding: str,
+               normal_convention: str = DEFAULT_NORMAL_CONVENTION) -> np.ndarray:
+    """File values (integer files normalised to [0, 1]) -> in-memory map values; inverse of :func:`encode_map`.
+
+    ``stored`` is ``(H, W, K)``; the map's channels are taken from it (a 1-channel file gives a
+    3-channel map by repetition, extra channels such as alpha are dropped).
+
+    Returns:
+        ``(H, W, C)`` float32 in the in-memory convention.
+    """
+    _check_convention(normal_convention)
+    spec = map_spec(map_name)
+    a = np.asarray(stored, dtype=np.float32)
+    if a.ndim == 2:
+        a = a[:, :, None]
+    a = np.repeat(a[:, :, :1], spec.channels, axis=2) if a.shape[2] < spec.channels else a[:, :, :spec.channels]
+    a = np.array(a, dtype=np.float32)
+    if encoding == "srgb":
+        a = srgb_to_linear(a)
+    elif encoding == "normal":
+        a = a * 2.0 - 1.0
+    elif encoding not in ("linear", "normal_xyz"):
+        raise ValueError(f"unknown map encoding {encoding!r}; valid: srgb, linear, normal, normal_xyz")
+    if map_name == "normal" and normal_convention == "directx":
+        a[:, :, 1] *= -1
+    return a
+
+
+# --- writing ----------------------------------------------------------------------------------------
+
+
+def _attribute_name(key: str) -> str:
+    # Namespaced (``x:y``) and standard capitalised names (``Copyright``) pass as they are;
+    # plain keys such as ``model`` become ``surfacenet:model``.
+    return key if ":" in key or key[:1].isupper() else f"surfacenet:{key}"
+
+
+def _attribute_value(value: Any) -> str | int | float:
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, int | float | str):
+        return value
+    return json.dumps(value, sort_keys=True, default=str)
+
+
+def _map_attributes(map_name: str, encoding: str, normal_convention: str,
+                    metadata: Mapping[str, Any] | None) -> dict[str, str | int | float]:
+    attrs: dict[str, str | int | float] = {
+        "Software": f"surfacenet {__version__}",
+        "surfacenet:map": map_name,
+        "surfacenet:encoding": encoding,
+        "surfacenet:normal_convention": normal_convention,
+    }
+    for key, value in (metadata or {}).items():
+        attrs[_attribute_name(str(key))] = _attribute_value(value)
+    return attrs
+
+
+def _colour_space_name(encoding: str) -> str:
+    if encoding == "srgb":
+        return "srgb_rec709_scene"
+    if encoding == "linear_colour":
+        return "lin_rec709_scene"
+    # Normals and roughness are not colours. Labelling them "linear" would make the PNG writer
+    # add a gAMA 1.0 chunk, which browsers and some engines apply to texture data.
+    return "data"
+
+
+def _write_pixels(filename: str, pixels: np.ndarray, spec: oiio.ImageSpec, writer: str) -> None:
+    """Write ``pixels`` to ``filename`` with OIIO writer ``writer``; raise OSError on failure."""
+    out = oiio.ImageOutput.create(writer)
+    if out is None:
+        raise OSError(_one_line(oiio.geterror()))
+    if not out.open(filename, spec):
+        raise OSError(_one_line(out.geterror()))
+    ok = out.write_image(pixels)
+    error = out.geterror()
+    ok = out.close() and ok
+    if not ok:
+        raise OSError(_one_line(error or out.geterror()))
+
+
+def _fsync(path: str, directory: bool = False) -> None:
+    fd = os.open(path, os.O_RDONLY | (getattr(os, "O_DIRECTORY", 0) if directory else 0))
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _check_target(path: str, fmt: FileFormat) -> str:
+    """The target's folder, after checking the target can be written; raises ImageWriteError."""
+    ext = os.path.splitext(path)[1].lstrip(".").lower()
+    if ext not in _WRITER_EXTENSIONS[fmt.writer]:
+        raise ImageWriteError(
+            f"{path}: format {fmt.name} writes .{fmt.extension} files, not {('.' + ext) if ext else 'no extension'}"
+        )
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.exists(folder):
+        raise ImageWriteError(f"{path}: output folder {folder} does not exist")
+    if not os.path.isdir(folder):
+        raise ImageWriteError(f"{path}: {folder} is not a folder")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise ImageWriteError(f"{path}: output folder {folder} is not writable")
+    if os.path.isdir(path):
+        raise ImageWriteError(f"{path}: a folder of that name exists")
+    return folder
+
+
+def write_map(path: str | os.PathLike, map_name: str, values: np.ndarray, *, fmt: str,
+              normal_convention: str = DEFAULT_NORMAL_CONVENTION,
+              metadata: Mapping[str, Any] | None = None) -> None:
+    """Write one map atomically in format ``fmt``.
+
+    Args:
+        path: target file; its extension must be the format's (``.png``, ``.tif``/``.tiff``,
+            ``.exr``); its folder must exist. An existing file is replaced only once the new one
+            is completely written and synced.
+        map_name: one of ``conventions.MAP_NAMES``.
+        values: ``(H, W, C)`` float32 in the in-memory convention (linear; unit normals, +Y up).
+        fmt: a :data:`FORMATS` key. Integer formats: diffuse/specular sRGB-encoded, roughness
+            linear grey (1 channel), normal (n + 1) / 2, round to nearest, clipped to range. EXR:
+            linear, normals raw XYZ.
+        normal_convention: ``opengl`` or ``directx`` (Y flipped in the file).
+        metadata: extra attributes; plain keys get the ``surfacenet:`` prefix (``model`` ->
+            ``surfacenet:model``), namespaced or capitalised keys are kept; non-scalar values are
+            stored as JSON.
+
+    The file gets ``Software = "surfacenet <version>"``, ``surfacenet:map``,
+    ``surfacenet:encoding``, ``surfacenet:normal_convention`` and a colour-space attribute: sRGB
+    for sRGB-encoded maps, linear Rec. 709 for linear colours, ``data`` for normals and roughness.
+
+    Raises:
+        ValueError: unknown map, format or convention; values of the wrong shape.
+        ImageWriteError: the file cannot be written (missing or read-only folder, disk full,
+            wrong extension, non-finite values); names the path. Nothing is left behind.
+    """
+    target = os.fspath(path)
+    file_format = get_format(fmt)
+    file_values, encoding = encode_map(map_name, values, integer=file_format.integer,
+                                       normal_convention=normal_convention)
+    bad = int(np.count_nonzero(~np.isfinite(file_values)))
+    if bad:
+        raise ImageWriteError(f"{target}: {map_name} map has {bad} NaN or infinite values; not written")
+    folder = _check_target(target, file_format)
+
+    h, w, c = file_values.shape
+    spec = oiio.ImageSpec(w, h, c, file_format.pixel_type)
+    if c == 1:
+        spec.channelnames = ("Y",)
+    if file_format.compression:
+        spec.attribute("compression", file_format.compression)
+    colour_encoding = "linear_colour" if encoding == "linear" and map_name in ("diffuse", "specular") else encoding
+    spec.attribute("oiio:ColorSpace", _colour_space_name(colour_encoding))
+    attrs = _map_attributes(map_name, encoding, normal_convention, metadata)
+    for key, value in attrs.items():
+        spec.attribute(key, value)
+    if not file_format.custom_metadata:
+        own = {k: v for k, v in attrs.items() if k.startswith("surfacenet:")}
+        spec.attribute("ImageDescription", json.dumps({"surfacenet": own}, sort_keys=True))
+
+    if file_format.integer:
+        pixels = np.rint(file_values * file_format.max_code).astype(file_format.pixel_type)
+    else:
+        pixels = np.ascontiguousarray(file_values)
+
+    name = os.path.basename(target)
+    ext = os.path.splitext(name)[1]
+    # Hidden, unique, in the target folder (same filesystem, so os.replace is atomic); the real
+    # extension stays last so that tools (and OIIO) recognise the format.
+    temp = os.path.join(folder, f".{name}.tmp-{secrets.token_hex(4)}{ext}")
+    try:
+        _write_pixels(temp, pixels, spec, file_format.writer)
+        _fsync(temp)
+        os.replace(temp, target)
+    except BaseException as exc:
+        try:
+            os.remove(temp)
+        except OSError:
+            pass
+        if isinstance(exc, OSError):
+            reason = exc.strerror or str(exc) or type(exc).__name__
+            raise ImageWriteError(f"{target}: cannot write ({_one_line(reason)})") from None
+        raise
+    try:
+        _fsync(folder, directory=True)
+    except OSError:
+        pass  # some filesystems refuse to fsync folders; the file itself is complete
+
+
+def read_map(path: str | os.PathLike, map_name: str, *,
+             normal_convention: str = DEFAULT_NORMAL_CONVENTION, encoding: str | None = None) -> np.ndarray:
+    """Read one map back into the in-memory convention (inverse of :func:`write_map`).
+
+    The encoding is ``encoding`` if given, else the file's ``surfacenet:encoding`` attribute,
+    else inferred from the file type (integer files: ``conventions`` integer encoding; float
+    files: linear / raw XYZ). The normal convention is the file's
+    ``surfacenet:normal_convention`` attribute when present, else ``normal_convention``.
+
+    Returns:
+        ``(H, W, C)`` float32, C = the map's channel count.
+
+    Raises:
+        ImageReadError: unreadable file (see :func:`read_image`).
+        ValueError: unknown map, convention or encoding.
+    """
+    p = os.fspath(path)
+    spec_map = map_spec(map_name)
+    _check_convention(normal_convention)
+    inp = _open(p)
+    try:
+        spec = inp.spec()
+        stored = _read_channels(inp, p, 0, min(spec.nchannels, max(spec_map.channels, 1)))
+        meta = _metadata_from_spec(spec)
+        is_float = spec.format.basetype in _FLOAT_TYPES
+    finally:
+        inp.close()
+    if encoding is None:
+        encoding = str(meta.get("surfacenet:encoding") or
+                       (spec_map.float_encoding if is_float else spec_map.integer_encoding))
+    convention = str(meta.get("surfacenet:normal_convention") or normal_convention)
+    if convention not in NORMAL_CONVENTIONS:
+        convention = normal_convention
+    return decode_map(map_name, stored, encoding, convention)
