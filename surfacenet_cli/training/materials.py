@@ -1,0 +1,681 @@
+"""Loading ground-truth materials from disk: Deschaintre strips and material folders.
+
+Numpy only (no torch): the torch datasets in :mod:`surfacenet_cli.training.datasets` and the
+evaluation in :mod:`surfacenet_cli.training.evaluation` sit on top of this module.
+
+Every loader returns a :class:`MaterialSample`: the four maps in the in-memory conventions of
+:mod:`surfacenet_cli.conventions` (float32, linear, unit normals +Y up, perceptual roughness),
+channels-last ``(H, W, C)``, plus, where the source has one, a photo of the material.
+
+Layouts
+-------
+=============  ==========================================================================
+layout         what is on disk
+=============  ==========================================================================
+strip          one image of 4 square tiles ``[normal | diffuse | roughness | specular]`` or
+               5 tiles ``[render | normal | diffuse | roughness | specular]`` (Deschaintre
+               et al.'s dataset format); tile encodings in :data:`STRIP_ENCODING`
+authors        a folder with ``diffuse normal roughness specular`` images (the SurfaceNet
+               authors' layout), same encodings as the strips; an optional ``render/``
+               folder (or ``render.*`` file) holds photos of it
+pbr            a folder with ``basecolor`` (sRGB), ``normal`` (OpenGL, (n+1)/2), ``roughness``
+               and optional ``metallic`` (linear), optional ``material.json`` (the
+               ``../shared/data/pbr/`` layout); metal/rough is converted (below)
+named          common PBR file naming (``*_Color``, ``*_BaseColor``, ``*_Albedo``,
+               ``*_NormalGL``, ``*_NormalDX``, ``*_Roughness``, ``*_Gloss``, ``*_Metalness``,
+               ``*_ORM`` / ``*_ARM``), or capture's own output ``{stem}_{map}.{ext}``
+=============  ==========================================================================
+
+Metal/rough conversion (linear, after decoding basecolor from sRGB)::
+
+    diffuse  = basecolor * (1 - metallic)
+    specular = 0.04 * (1 - metallic) + basecolor * metallic
+
+Packed ORM/ARM textures hold ambient occlusion in R (ignored), roughness in G, metal in B.
+Gloss maps are converted as roughness = 1 - gloss.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..colorspace import srgb_to_linear
+from ..conventions import CHANNEL_SLICES, MAP_NAMES, MAPS, TOTAL_CHANNELS, Encoding
+from ..errors import DatasetError, ImageReadError, SurfaceNetError
+
+__all__ = [
+    "STRIP_MAP_ORDER",
+    "STRIP_ENCODING",
+    "DIELECTRIC_F0",
+    "IMAGE_EXTENSIONS",
+    "LAYOUTS",
+    "MaterialSample",
+    "read_pixels",
+    "decode_map",
+    "encode_map",
+    "split_strip",
+    "load_strip",
+    "metal_rough_to_diffuse_specular",
+    "detect_layout",
+    "load_material_folder",
+    "load_material",
+    "find_materials",
+    "load_materials",
+    "stack_maps",
+    "unstack_maps",
+    "downscale_maps",
+    "normalize_normals",
+]
+
+#: Map order of the tiles in a Deschaintre strip (after the optional render tile).
+STRIP_MAP_ORDER: tuple[str, ...] = ("normal", "diffuse", "roughness", "specular")
+
+#: How each map is encoded in Deschaintre strips and in the authors' folders: the one place to
+#: change should the renderer's fidelity work find another convention. The data README says
+#: "maps stored linear; normal (n+1)/2".
+STRIP_ENCODING: dict[str, Encoding] = {
+    "normal": "normal",
+    "diffuse": "linear",
+    "roughness": "linear",
+    "specular": "linear",
+}
+
+#: F0 of dielectrics in the metal/rough workflow.
+DIELECTRIC_F0 = 0.04
+
+IMAGE_EXTENSIONS: tuple[str, ...] = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".exr", ".bmp", ".tga", ".webp")
+
+# Clearly-flat normals have z = 1; a (n+1)/2-encoded 8-bit normal can round to z <= 0 at grazing
+# slopes, which the renderer cannot shade, so z is kept at least this after decoding.
+_MIN_NORMAL_Z = 1e-3
+
+
+@dataclass(frozen=True)
+class MaterialSample:
+    """One ground-truth material.
+
+    Attributes:
+        name: material name (strip file stem or folder name).
+        maps: ``{map name: (H, W, C) float32}`` in the in-memory conventions (linear; unit
+            normals, +Y up; perceptual roughness, one channel).
+        image: an optional photo of the material, ``(h, w, 3)`` float32 sRGB-encoded in [0, 1]
+            (a strip's render tile, an authors' folder render), as stored.
+        source: the path it was read from.
+        layout: the layout name (one of :data:`LAYOUTS`).
+    """
+
+    name: str
+    maps: Mapping[str, np.ndarray]
+    image: np.ndarray | None = None
+    source: str = ""
+    layout: str = ""
+    extra_images: tuple[np.ndarray, ...] = field(default=(), repr=False)
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """``(H, W)`` of the maps."""
+        return self.maps["diffuse"].shape[:2]
+
+    def stacked(self) -> np.ndarray:
+        """The maps as one ``(H, W, 10)`` float32 array in :data:`MAP_NAMES` order."""
+        return stack_maps(self.maps)
+
+
+# ----------------------------------------------------------------------------------- pixels
+
+
+def read_pixels(path: str | Path) -> np.ndarray:
+    """Read an image's stored values, with no transfer function applied.
+
+    Returns:
+        ``(H, W, C)`` float32: integer formats scaled to [0, 1], float formats as stored;
+        C is the file's channel count (alpha dropped for 2 and 4 channels).
+
+    Raises:
+        ImageReadError: naming the file, when it is missing or cannot be decoded.
+    """
+    import OpenImageIO as oiio
+
+    path = Path(path)
+    if not path.is_file():
+        raise ImageReadError(f"{path}: no such file")
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        raise ImageReadError(f"{path}: cannot read image ({oiio.geterror().strip() or 'unknown format'})")
+    try:
+        spec = inp.spec()
+        pixels = inp.read_image(0, 0, 0, spec.nchannels, "float")
+        error = inp.geterror()
+    finally:
+        inp.close()
+    if pixels is None or spec.width == 0 or spec.height == 0:
+        raise ImageReadError(f"{path}: cannot decode image ({error.strip() or 'no pixels'})")
+    pixels = np.asarray(pixels, dtype=np.float32).reshape(spec.height, spec.width, spec.nchannels)
+    if spec.nchannels in (2, 4):
+        pixels = pixels[..., : spec.nchannels - 1]
+    if not np.all(np.isfinite(pixels)):
+        raise ImageReadError(f"{path}: image has non-finite values")
+    return pixels
+
+
+def _channels(values: np.ndarray, channels: int) -> np.ndarray:
+    """Grey -> RGB or RGB -> grey (mean), so that a map has its conventional channel count."""
+    have = values.shape[-1]
+    if have == channels:
+        return values
+    if channels == 1:
+        return values.mean(axis=-1, keepdims=True)
+    if have == 1:
+        return np.repeat(values, channels, axis=-1)
+    return values[..., :channels]
+
+
+def normalize_normals(normal: np.ndarray) -> np.ndarray:
+    """Unit normals with z kept positive; ``(..., 3)`` in, ``(..., 3)`` float32 out."""
+    normal = np.asarray(normal, dtype=np.float32).copy()
+    normal[..., 2] = np.maximum(normal[..., 2], _MIN_NORMAL_Z)
+    return normal / np.linalg.norm(normal, axis=-1, keepdims=True)
+
+
+def decode_map(values: np.ndarray, map_name: str, encoding: Encoding, *, normal_convention: str = "opengl") -> np.ndarray:
+    """Stored values of one map -> the in-memory convention.
+
+    Args:
+        values: ``(H, W, C)`` stored values in [0, 1] (any channel count).
+        map_name: one of :data:`MAP_NAMES`.
+        encoding: ``srgb`` (sRGB transfer), ``linear`` or ``normal`` ((n + 1) / 2).
+        normal_convention: ``opengl`` (+Y up) or ``directx`` (green flipped), normals only.
+
+    Returns:
+        ``(H, W, channels)`` float32 in the conventions (normals unit, z > 0).
+    """
+    spec = MAPS[map_name]
+    values = np.asarray(values, dtype=np.float32)
+    if encoding == "normal":
+        if map_name != "normal":
+            raise ValueError(f"encoding 'normal' is for the normal map, not {map_name!r}")
+        normal = _channels(values, 3) * 2.0 - 1.0
+        if normal_convention == "directx":
+            normal[..., 1] = -normal[..., 1]
+        elif normal_convention != "opengl":
+            raise ValueError(f"unknown normal convention {normal_convention!r}; valid: opengl, directx")
+        return normalize_normals(normal)
+    if map_name == "normal":
+        raise ValueError(f"the normal map must use encoding 'normal', got {encoding!r}")
+    if encoding == "srgb":
+        values = srgb_to_linear(np.clip(values, 0.0, 1.0))
+    elif encoding != "linear":
+        raise ValueError(f"unknown encoding {encoding!r}; valid: srgb, linear, normal")
+    return np.clip(_channels(values, spec.channels), 0.0, 1.0).astype(np.float32)
+
+
+def encode_map(values: np.ndarray, map_name: str, encoding: Encoding) -> np.ndarray:
+    """In-memory map -> stored values in [0, 1] (inverse of :func:`decode_map` for OpenGL)."""
+    from ..colorspace import linear_to_srgb
+
+    values = np.asarray(values, dtype=np.float32)
+    if encoding == "normal":
+        return np.clip((values + 1.0) * 0.5, 0.0, 1.0)
+    if encoding == "srgb":
+        return np.clip(linear_to_srgb(np.clip(values, 0.0, 1.0)), 0.0, 1.0).astype(np.float32)
+    return np.clip(values, 0.0, 1.0)
+
+
+def stack_maps(maps: Mapping[str, np.ndarray]) -> np.ndarray:
+    """``{map: (H, W, C)}`` -> ``(H, W, 10)`` float32 in :data:`MAP_NAMES` order."""
+    return np.concatenate([np.asarray(maps[name], dtype=np.float32) for name in MAP_NAMES], axis=-1)
+
+
+def unstack_maps(stacked: np.ndarray) -> dict[str, np.ndarray]:
+    """``(H, W, 10)`` -> ``{map: (H, W, C)}`` (views, not copies)."""
+    if stacked.shape[-1] != TOTAL_CHANNELS:
+        raise ValueError(f"expected {TOTAL_CHANNELS} channels, got shape {stacked.shape}")
+    return {name: stacked[..., sl] for name, sl in CHANNEL_SLICES.items()}
+
+
+def downscale_maps(maps: Mapping[str, np.ndarray], factor: int) -> dict[str, np.ndarray]:
+    """Box-filter every map by an integer ``factor`` (normals renormalised)."""
+    if factor <= 1:
+        return dict(maps)
+    out = {}
+    for name, values in maps.items():
+        h, w, c = values.shape
+        h2, w2 = h // factor, w // factor
+        block = values[: h2 * factor, : w2 * factor].reshape(h2, factor, w2, factor, c).mean(axis=(1, 3))
+        out[name] = normalize_normals(block) if name == "normal" else block.astype(np.float32)
+    return out
+
+
+# ----------------------------------------------------------------------------------- strips
+
+
+def split_strip(pixels: np.ndarray, path: str | Path = "strip") -> tuple[np.ndarray | None, list[np.ndarray]]:
+    """Cut a strip into ``(render or None, [normal, diffuse, roughness, specular] tiles)``.
+
+    A strip is ``H`` high and ``4 H`` (maps only) or ``5 H`` (render first) wide.
+
+    Raises:
+        DatasetError: naming ``path``, when the width is neither 4 nor 5 times the height.
+    """
+    h, w = pixels.shape[:2]
+    if h == 0 or w % h != 0 or w // h not in (4, 5):
+        raise DatasetError(
+            f"{path}: strip is {w}x{h}; expected 4 or 5 square tiles side by side (width 4x or 5x the height)"
+        )
+    tiles = [pixels[:, i * h : (i + 1) * h] for i in range(w // h)]
+    render = tiles.pop(0) if len(tiles) == 5 else None
+    return render, tiles
+
+
+def load_strip(path: str | Path, *, encoding: Mapping[str, Encoding] | None = None) -> MaterialSample:
+    """Load a Deschaintre strip (4 or 5 tiles; see :func:`split_strip`).
+
+    Args:
+        path: the strip image.
+        encoding: map -> stored encoding; :data:`STRIP_ENCODING` by default.
+
+    Returns:
+        A :class:`MaterialSample` with ``image`` = the render tile (sRGB, as stored) if present.
+    """
+    path = Path(path)
+    encoding = dict(STRIP_ENCODING if encoding is None else encoding)
+    pixels = read_pixels(path)
+    render, tiles = split_strip(pixels, path)
+    maps = {name: decode_map(tile, name, encoding[name]) for name, tile in zip(STRIP_MAP_ORDER, tiles, strict=True)}
+    image = None if render is None else np.clip(_channels(render, 3), 0.0, 1.0)
+    return MaterialSample(name=path.stem, maps=maps, image=image, source=str(path), layout="strip")
+
+
+# --------------------------------------------------------------------------- metal / rough
+
+
+def metal_rough_to_diffuse_specular(
+    basecolor: np.ndarray, metallic: np.ndarray | float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Metal/rough -> the paper's diffuse/specular parameterisation.
+
+    Args:
+        basecolor: ``(H, W, 3)`` LINEAR base colour (decode sRGB files first), [0, 1].
+        metallic: ``(H, W, 1)`` or a scalar, [0, 1].
+
+    Returns:
+        ``(diffuse, specular)``, each ``(H, W, 3)`` float32 linear:
+        ``diffuse = basecolor (1 - m)``, ``specular = 0.04 (1 - m) + basecolor m``.
+    """
+    basecolor = np.asarray(basecolor, dtype=np.float32)
+    metallic = np.clip(np.asarray(metallic, dtype=np.float32), 0.0, 1.0)
+    diffuse = basecolor * (1.0 - metallic)
+    specular = DIELECTRIC_F0 * (1.0 - metallic) + basecolor * metallic
+    return diffuse.astype(np.float32), np.broadcast_to(specular, basecolor.shape).astype(np.float32)
+
+
+# ----------------------------------------------------------------------------------- folders
+
+#: Roles of files in a material folder, recognised from the tokens of their names (lower-cased,
+#: split on anything not a letter or digit). Names are scanned from the right, because the map
+#: kind comes last (``rusty_metal_04_disp_1k`` is a displacement map, not a metal map); at each
+#: position the roles are tried in this order. ``None`` marks known maps that are not used.
+_ROLE_TOKENS: tuple[tuple[str | None, tuple[tuple[str, ...], ...]], ...] = (
+    (None, (("disp",), ("displacement",), ("height",), ("depth",), ("ao",), ("ambientocclusion",),
+            ("occlusion",), ("opacity",), ("alpha",), ("bump",), ("emission",), ("emissive",),
+            ("preview",), ("mask",), ("cavity",), ("id",), ("sphere",), ("render",))),
+    ("normal_dx", (("normaldx",), ("nor", "dx"), ("normal", "dx"), ("normal", "directx"), ("nrm", "dx"))),
+    ("normal", (("normalgl",), ("nor", "gl"), ("normal", "gl"), ("normal", "opengl"), ("nrm", "gl"),
+                ("normal",), ("nor",), ("nrm",), ("normals",))),
+    ("packed", (("orm",), ("arm",))),
+    ("basecolor", (("base", "color"), ("base", "colour"), ("basecolor",), ("basecolour",), ("albedo",),
+                   ("color",), ("colour",), ("col",))),
+    ("diffuse", (("diffuse",), ("diff",))),
+    ("specular", (("specular",), ("spec",))),
+    ("roughness", (("roughness",), ("rough",), ("rgh",))),
+    ("gloss", (("glossiness",), ("gloss",))),
+    ("metallic", (("metallic",), ("metalness",), ("metal",))),
+)
+
+#: The layouts :func:`load_material_folder` understands.
+LAYOUTS: tuple[str, ...] = ("strip", "authors", "pbr", "named")
+
+
+def _image_files(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS)
+
+
+def _tokens(stem: str) -> list[str]:
+    return [t for t in re.split(r"[^a-z0-9]+", stem.lower()) if t]
+
+
+def _role(stem: str) -> str | None:
+    """The map a file holds, from its name (see :data:`_ROLE_TOKENS`), or None."""
+    tokens = _tokens(stem)
+    for i in range(len(tokens) - 1, -1, -1):
+        for role, alternatives in _ROLE_TOKENS:
+            for alternative in alternatives:
+                if tuple(tokens[i : i + len(alternative)]) == alternative:
+                    return role
+    return None
+
+
+def _exact(files: Sequence[Path], stem: str) -> Path | None:
+    matches = [p for p in files if p.stem.lower() == stem]
+    return matches[0] if matches else None
+
+
+def detect_layout(folder: str | Path) -> str | None:
+    """The layout of a material folder (``authors``, ``pbr``, ``named``) or None if it is none."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return None
+    files = _image_files(folder)
+    if all(_exact(files, name) for name in MAP_NAMES):
+        return "authors"
+    if _exact(files, "basecolor") and _exact(files, "normal") and _exact(files, "roughness"):
+        return "pbr"
+    roles = {_role(p.stem) for p in files}
+    has_colour = bool(roles & {"basecolor", "diffuse"})
+    has_rough = bool(roles & {"roughness", "gloss", "packed"})
+    if has_colour and has_rough and roles & {"normal", "normal_dx"}:
+        return "named"
+    return None
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise DatasetError(f"{path}: cannot read material description ({exc})") from None
+    if not isinstance(doc, dict):
+        raise DatasetError(f"{path}: material description must be a JSON object")
+    return doc
+
+
+def _decode_file(path: Path, map_name: str, integer_encoding: Encoding, *, normal_convention: str = "opengl"):
+    """Read one map file. Float files (EXR, float TIFF) hold linear values / raw XYZ normals."""
+    pixels = read_pixels(path)
+    if path.suffix.lower() == ".exr":
+        if map_name == "normal":
+            normal = _channels(pixels, 3).copy()
+            if normal_convention == "directx":
+                normal[..., 1] = -normal[..., 1]
+            return normalize_normals(normal)
+        integer_encoding = "linear"
+    return decode_map(pixels, map_name, integer_encoding, normal_convention=normal_convention)
+
+
+def _check_sizes(maps: Mapping[str, np.ndarray], folder: Path) -> None:
+    sizes = {name: values.shape[:2] for name, values in maps.items()}
+    if len(set(sizes.values())) != 1:
+        listed = ", ".join(f"{name} {w}x{h}" for name, (h, w) in sizes.items())
+        raise DatasetError(f"{folder}: maps differ in size ({listed})")
+
+
+def _renders(folder: Path) -> list[np.ndarray]:
+    candidates: list[Path] = []
+    if (folder / "render").is_dir():
+        candidates = _image_files(folder / "render")
+    candidates += [p for p in _image_files(folder) if p.stem.lower() in ("render", "input", "photo")]
+    return [np.clip(_channels(read_pixels(p), 3), 0.0, 1.0) for p in candidates]
+
+
+def _load_authors(folder: Path, encoding: Mapping[str, Encoding]) -> MaterialSample:
+    files = _image_files(folder)
+    maps = {name: _decode_file(_exact(files, name), name, encoding[name]) for name in MAP_NAMES}
+    _check_sizes(maps, folder)
+    renders = _renders(folder)
+    return MaterialSample(
+        name=folder.name,
+        maps=maps,
+        image=renders[0] if renders else None,
+        source=str(folder),
+        layout="authors",
+        extra_images=tuple(renders[1:]),
+    )
+
+
+def _pbr_conventions(folder: Path) -> tuple[str, bool]:
+    """(normal convention, whether to ignore the metallic map) from ``material.json``."""
+    description = folder / "material.json"
+    if not description.is_file():
+        return "opengl", False
+    doc = _read_json(description)
+    convention = str(doc.get("normal_convention", "OpenGL")).lower()
+    normal_convention = "directx" if "directx" in convention or convention.startswith("dx") else "opengl"
+    notes = str(doc.get("notes", "")).lower()
+    return normal_convention, "treat as dielectric" in notes
+
+
+def _metal_rough_maps(
+    folder: Path,
+    basecolor: Path,
+    normal: Path,
+    normal_convention: str,
+    roughness: Path | None = None,
+    gloss: Path | None = None,
+    metallic: Path | None = None,
+    packed: Path | None = None,
+) -> dict[str, np.ndarray]:
+    base = _decode_file(basecolor, "diffuse", "srgb")
+    normal_map = _decode_file(normal, "normal", "normal", normal_convention=normal_convention)
+    packed_pixels = None
+    if packed is not None:
+        packed_pixels = _channels(read_pixels(packed), 3)
+    if roughness is not None:
+        rough = _decode_file(roughness, "roughness", "linear")
+    elif gloss is not None:
+        rough = 1.0 - _decode_file(gloss, "roughness", "linear")
+    elif packed_pixels is not None:
+        rough = np.clip(packed_pixels[..., 1:2], 0.0, 1.0)
+    else:
+        raise DatasetError(f"{folder}: no roughness, gloss or ORM map")
+    if metallic is not None:
+        metal = _decode_file(metallic, "roughness", "linear")
+    elif packed_pixels is not None:
+        metal = np.clip(packed_pixels[..., 2:3], 0.0, 1.0)
+    else:
+        metal = np.zeros_like(rough)
+    _check_sizes({"basecolor": base, "normal": normal_map, "roughness": rough, "metallic": metal}, folder)
+    diffuse, specular = metal_rough_to_diffuse_specular(base, metal)
+    return {"diffuse": diffuse, "normal": normal_map, "roughness": rough.astype(np.float32), "specular": specular}
+
+
+def _load_pbr(folder: Path) -> MaterialSample:
+    files = _image_files(folder)
+    normal_convention, dielectric = _pbr_conventions(folder)
+    metallic = None if dielectric else _exact(files, "metallic")
+    maps = _metal_rough_maps(
+        folder,
+        basecolor=_exact(files, "basecolor"),
+        normal=_exact(files, "normal"),
+        normal_convention=normal_convention,
+        roughness=_exact(files, "roughness"),
+        metallic=metallic,
+    )
+    return MaterialSample(name=folder.name, maps=maps, source=str(folder), layout="pbr")
+
+
+def _load_named(folder: Path, default_normal_convention: str) -> MaterialSample:
+    by_role: dict[str, Path] = {}
+    for path in _image_files(folder):
+        role = _role(path.stem)
+        # Prefer PNG/EXR over JPEG when a map comes in several formats.
+        if role is not None and (role not in by_role or path.suffix.lower() in (".png", ".exr", ".tif", ".tiff")):
+            by_role[role] = path
+    if "normal" in by_role:
+        normal, convention = by_role["normal"], default_normal_convention
+    else:
+        normal, convention = by_role["normal_dx"], "directx"
+    if "diffuse" in by_role and "specular" in by_role:
+        # Specular/gloss workflow (also capture's own output): maps are stored as the
+        # conventions say (diffuse and specular sRGB-encoded in 8/16-bit files).
+        maps = {
+            "diffuse": _decode_file(by_role["diffuse"], "diffuse", MAPS["diffuse"].integer_encoding),
+            "normal": _decode_file(normal, "normal", "normal", normal_convention=convention),
+            "specular": _decode_file(by_role["specular"], "specular", MAPS["specular"].integer_encoding),
+        }
+        if "roughness" in by_role:
+            maps["roughness"] = _decode_file(by_role["roughness"], "roughness", "linear")
+        elif "gloss" in by_role:
+            maps["roughness"] = 1.0 - _decode_file(by_role["gloss"], "roughness", "linear")
+        else:
+            raise DatasetError(f"{folder}: no roughness or gloss map")
+        _check_sizes(maps, folder)
+        maps = {name: maps[name] for name in MAP_NAMES}
+    else:
+        colour = by_role.get("basecolor", by_role.get("diffuse"))
+        maps = _metal_rough_maps(
+            folder,
+            basecolor=colour,
+            normal=normal,
+            normal_convention=convention,
+            roughness=by_role.get("roughness"),
+            gloss=by_role.get("gloss"),
+            metallic=by_role.get("metallic"),
+            packed=by_role.get("packed"),
+        )
+    return MaterialSample(name=folder.name, maps=maps, source=str(folder), layout="named")
+
+
+def load_material_folder(
+    folder: str | Path,
+    *,
+    encoding: Mapping[str, Encoding] | None = None,
+    normal_convention: str = "opengl",
+) -> MaterialSample:
+    """Load one material folder of any layout in :data:`LAYOUTS` (detected from file names).
+
+    Args:
+        folder: the material's folder.
+        encoding: stored encodings of the authors' layout (:data:`STRIP_ENCODING` by default).
+        normal_convention: of ``*_normal`` files in the named layout whose name does not say
+            (``*_NormalGL`` / ``*_NormalDX`` always win).
+
+    Raises:
+        DatasetError / ImageReadError: naming the folder or file and the problem.
+    """
+    folder = Path(folder)
+    layout = detect_layout(folder)
+    if layout is None:
+        raise DatasetError(
+            f"{folder}: not a material folder (expected diffuse/normal/roughness/specular, "
+            "basecolor/normal/roughness[/metallic], or *_Color/*_Normal*/*_Roughness files)"
+        )
+    if layout == "authors":
+        return _load_authors(folder, dict(STRIP_ENCODING if encoding is None else encoding))
+    if layout == "pbr":
+        return _load_pbr(folder)
+    return _load_named(folder, normal_convention)
+
+
+def load_material(path: str | Path, **kwargs) -> MaterialSample:
+    """Load a strip file or a material folder."""
+    path = Path(path)
+    if path.is_dir():
+        return load_material_folder(path, **kwargs)
+    if not path.exists():
+        raise DatasetError(f"{path}: no such file or folder")
+    return load_strip(path, encoding=kwargs.get("encoding"))
+
+
+def find_materials(root: str | Path) -> list[Path]:
+    """Candidate materials under ``root``: ``root`` itself if it is a strip or material folder,
+    else its strip images and material sub-folders (one level), sorted by name.
+
+    Raises:
+        DatasetError: when ``root`` does not exist.
+    """
+    root = Path(root)
+    if not root.exists():
+        raise DatasetError(f"{root}: no such file or folder")
+    if root.is_file() or detect_layout(root) is not None:
+        return [root]
+    found = []
+    for child in sorted(root.iterdir()):
+        if child.is_dir() and detect_layout(child) is not None:
+            found.append(child)
+        elif child.is_file() and child.suffix.lower() in IMAGE_EXTENSIONS:
+            found.append(child)
+    return found
+
+
+def load_materials(
+    sources: str | Path | Iterable[str | Path],
+    *,
+    names: Iterable[str] | None = None,
+    max_size: int | None = None,
+    on_skip: Callable[[str], None] | None = None,
+    **kwargs,
+) -> tuple[list[MaterialSample], list[str]]:
+    """Load every usable material from folders / strip files, skipping the unusable ones.
+
+    Args:
+        sources: a path or paths; each is expanded by :func:`find_materials`.
+        names: keep only materials with these names (strip stems / folder names); a listed
+            name that is not found counts as skipped.
+        max_size: box-downscale maps by an integer factor until both sides are <= this.
+        on_skip: called with one message per skipped file (default: ``warnings.warn``).
+        **kwargs: passed to :func:`load_material`.
+
+    Returns:
+        ``(materials, skipped messages)``.
+
+    Raises:
+        DatasetError: when nothing usable was found.
+    """
+    import warnings
+
+    if isinstance(sources, (str, Path)):
+        sources = [sources]
+    sources = [Path(s) for s in sources]
+    report = on_skip or (lambda message: warnings.warn(message, stacklevel=3))
+    wanted = None if names is None else list(dict.fromkeys(names))
+    materials: list[MaterialSample] = []
+    skipped: list[str] = []
+
+    def skip(message: str) -> None:
+        skipped.append(message)
+        report(f"skipped {message}")
+
+    candidates: list[Path] = []
+    for source in sources:
+        try:
+            candidates += find_materials(source)
+        except DatasetError as exc:
+            skip(str(exc))
+    if wanted is not None:
+        by_name = {}
+        for path in candidates:
+            by_name.setdefault(path.stem if path.is_file() else path.name, path)
+        for name in wanted:
+            if name not in by_name:
+                skip(f"{name}: not found in {', '.join(str(s) for s in sources)}")
+        candidates = [by_name[name] for name in wanted if name in by_name]
+    for path in candidates:
+        try:
+            material = load_material(path, **kwargs)
+        except SurfaceNetError as exc:
+            skip(str(exc))
+            continue
+        if max_size is not None:
+            factor = 1
+            while max(material.size) // factor > max_size:
+                factor *= 2
+            if factor > 1:
+                material = MaterialSample(
+                    name=material.name,
+                    maps=downscale_maps(material.maps, factor),
+                    image=material.image,
+                    source=material.source,
+                    layout=material.layout,
+                    extra_images=material.extra_images,
+                )
+        materials.append(material)
+    if not materials:
+        where = ", ".join(str(s) for s in sources) or "(no paths)"
+        detail = f" ({len(skipped)} skipped)" if skipped else ""
+        raise DatasetError(f"{where}: no usable material found{detail}")
+    return materials, skipped

@@ -1,0 +1,296 @@
+"""Material loaders (every layout), metal/rough conversion, augmentation geometry, datasets.
+
+Every test writes its own tiny images; nothing here reads ../shared.
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+
+import numpy as np
+import OpenImageIO as oiio
+import pytest
+
+from surfacenet_cli.conventions import CHANNEL_SLICES, MAP_NAMES
+from surfacenet_cli.errors import DatasetError
+from surfacenet_cli.training import materials as mat
+
+# ------------------------------------------------------------------------------ helpers
+
+
+def write_image(path: Path, values: np.ndarray, bits: int = 8) -> np.ndarray:
+    """Write [0, 1] values as an 8/16-bit image; returns the values as stored (quantised)."""
+    values = np.atleast_3d(np.asarray(values, dtype=np.float64))
+    top = 2**bits - 1
+    codes = np.round(np.clip(values, 0, 1) * top).astype(np.uint8 if bits == 8 else np.uint16)
+    spec = oiio.ImageSpec(codes.shape[1], codes.shape[0], codes.shape[2], "uint8" if bits == 8 else "uint16")
+    out = oiio.ImageOutput.create(str(path))
+    assert out is not None, oiio.geterror()
+    assert out.open(str(path), spec)
+    assert out.write_image(codes)
+    out.close()
+    return codes.astype(np.float64) / top
+
+
+def srgb_decode(x):
+    x = np.asarray(x, dtype=np.float64)
+    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
+
+
+def srgb_encode(x):
+    x = np.asarray(x, dtype=np.float64)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(np.maximum(x, 0), 1 / 2.4) - 0.055)
+
+
+def random_normals(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
+    n = np.concatenate([rng.uniform(-0.6, 0.6, (h, w, 2)), np.ones((h, w, 1))], axis=-1)
+    return n / np.linalg.norm(n, axis=-1, keepdims=True)
+
+
+def decode_normal_codes(stored: np.ndarray) -> np.ndarray:
+    n = stored * 2 - 1
+    return n / np.linalg.norm(n, axis=-1, keepdims=True)
+
+
+def make_strip(path: Path, size: int, *, render: bool, seed: int = 0) -> dict[str, np.ndarray]:
+    """Write a strip [render?] normal diffuse roughness specular; return the stored tiles."""
+    rng = np.random.default_rng(seed)
+    tiles = {
+        "render": rng.uniform(0, 1, (size, size, 3)),
+        "normal": (random_normals(rng, size, size) + 1) / 2,
+        "diffuse": rng.uniform(0, 1, (size, size, 3)),
+        "roughness": np.repeat(rng.uniform(0, 1, (size, size, 1)), 3, axis=-1),
+        "specular": rng.uniform(0, 0.2, (size, size, 3)),
+    }
+    order = (["render"] if render else []) + ["normal", "diffuse", "roughness", "specular"]
+    stored = write_image(path, np.concatenate([tiles[k] for k in order], axis=1))
+    return {k: stored[:, i * size : (i + 1) * size] for i, k in enumerate(order)}
+
+
+# ------------------------------------------------------------------------------ strips
+
+
+@pytest.mark.parametrize("render", [False, True])
+def test_strip_loads_with_the_stated_encoding(tmp_path, render):
+    stored = make_strip(tmp_path / "mat_a.png", 16, render=render)
+    sample = mat.load_strip(tmp_path / "mat_a.png")
+    assert sample.name == "mat_a" and sample.layout == "strip"
+    assert sample.size == (16, 16)
+    # README convention: maps stored linear, normal (n + 1) / 2.
+    np.testing.assert_allclose(sample.maps["diffuse"], stored["diffuse"], atol=1e-6)
+    np.testing.assert_allclose(sample.maps["specular"], stored["specular"], atol=1e-6)
+    np.testing.assert_allclose(sample.maps["roughness"][..., 0], stored["roughness"][..., 0], atol=1e-6)
+    np.testing.assert_allclose(sample.maps["normal"], decode_normal_codes(stored["normal"]), atol=1e-5)
+    assert sample.maps["roughness"].shape == (16, 16, 1)
+    if render:
+        np.testing.assert_allclose(sample.image, stored["render"], atol=1e-6)
+    else:
+        assert sample.image is None
+    stacked = sample.stacked()
+    assert stacked.shape == (16, 16, 10) and stacked.dtype == np.float32
+    np.testing.assert_array_equal(stacked[..., CHANNEL_SLICES["normal"]], sample.maps["normal"])
+
+
+def test_strip_encoding_is_read_from_one_table(tmp_path):
+    stored = make_strip(tmp_path / "m.png", 8, render=False)
+    encoding = dict(mat.STRIP_ENCODING, diffuse="srgb")
+    sample = mat.load_strip(tmp_path / "m.png", encoding=encoding)
+    np.testing.assert_allclose(sample.maps["diffuse"], srgb_decode(stored["diffuse"]), atol=1e-6)
+
+
+def test_strip_of_wrong_shape_is_an_error_naming_it(tmp_path):
+    write_image(tmp_path / "odd.png", np.zeros((16, 48, 3)))
+    with pytest.raises(DatasetError, match=r"odd\.png.*48x16"):
+        mat.load_strip(tmp_path / "odd.png")
+
+
+def test_bad_files_are_skipped_by_name_and_the_rest_loads(tmp_path):
+    make_strip(tmp_path / "good.png", 8, render=False)
+    write_image(tmp_path / "wrong_shape.png", np.zeros((8, 24, 3)))
+    (tmp_path / "corrupt.png").write_bytes(b"\x89PNG\r\n\x1a\n not really a png")
+    messages: list[str] = []
+    materials, skipped = mat.load_materials(tmp_path, on_skip=messages.append)
+    assert [m.name for m in materials] == ["good"]
+    assert len(skipped) == 2 and len(messages) == 2
+    assert any("wrong_shape.png" in s for s in skipped)
+    assert any("corrupt.png" in s for s in skipped)
+    assert all(m.startswith("skipped ") for m in messages)
+
+
+def test_skips_warn_by_default(tmp_path):
+    make_strip(tmp_path / "good.png", 8, render=False)
+    write_image(tmp_path / "bad.png", np.zeros((8, 8, 3)))
+    with pytest.warns(UserWarning, match=r"bad\.png"):
+        mat.load_materials(tmp_path)
+
+
+def test_nothing_usable_is_a_dataset_error(tmp_path):
+    write_image(tmp_path / "bad.png", np.zeros((8, 8, 3)))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with pytest.raises(DatasetError, match="no usable material"):
+            mat.load_materials(tmp_path)
+    with pytest.raises(DatasetError, match="no usable material"):
+        mat.load_materials(tmp_path / "missing", on_skip=lambda m: None)
+
+
+def test_names_select_materials_and_missing_names_are_reported(tmp_path):
+    for name in ("a", "b", "c"):
+        make_strip(tmp_path / f"{name}.png", 8, render=False)
+    materials, skipped = mat.load_materials(tmp_path, names=["c", "a", "zz"], on_skip=lambda m: None)
+    assert [m.name for m in materials] == ["c", "a"]
+    assert len(skipped) == 1 and "zz" in skipped[0]
+
+
+def test_max_size_downscales_by_box_filter(tmp_path):
+    stored = make_strip(tmp_path / "m.png", 16, render=False)
+    materials, _ = mat.load_materials(tmp_path, max_size=8)
+    diffuse = materials[0].maps["diffuse"]
+    assert diffuse.shape == (8, 8, 3)
+    np.testing.assert_allclose(diffuse, stored["diffuse"].reshape(8, 2, 8, 2, 3).mean(axis=(1, 3)), atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(materials[0].maps["normal"], axis=-1), 1, atol=1e-5)
+
+
+# ------------------------------------------------------------------------------ folders
+
+
+def test_authors_folder_layout(tmp_path):
+    rng = np.random.default_rng(1)
+    folder = tmp_path / "mat"
+    (folder / "render").mkdir(parents=True)
+    d = write_image(folder / "diffuse.png", rng.uniform(0, 1, (8, 8, 3)))
+    n = write_image(folder / "normal.png", (random_normals(rng, 8, 8) + 1) / 2)
+    r = write_image(folder / "roughness.png", rng.uniform(0, 1, (8, 8)))
+    s = write_image(folder / "specular.png", rng.uniform(0, 1, (8, 8, 3)))
+    photo = write_image(folder / "render" / "0.png", rng.uniform(0, 1, (8, 8, 3)))
+    assert mat.detect_layout(folder) == "authors"
+    sample = mat.load_material(folder)
+    np.testing.assert_allclose(sample.maps["diffuse"], d, atol=1e-6)
+    np.testing.assert_allclose(sample.maps["specular"], s, atol=1e-6)
+    np.testing.assert_allclose(sample.maps["roughness"], r, atol=1e-6)
+    np.testing.assert_allclose(sample.maps["normal"], decode_normal_codes(n), atol=1e-5)
+    np.testing.assert_allclose(sample.image, photo, atol=1e-6)
+
+
+def test_metal_rough_conversion_hand_computed():
+    base = np.array([[[0.8, 0.4, 0.2], [0.5, 0.5, 0.5]]])
+    metal = np.array([[[1.0], [0.25]]])
+    diffuse, specular = mat.metal_rough_to_diffuse_specular(base, metal)
+    # Pixel 0: full metal -> black diffuse, specular = basecolor.
+    np.testing.assert_allclose(diffuse[0, 0], [0, 0, 0], atol=1e-7)
+    np.testing.assert_allclose(specular[0, 0], [0.8, 0.4, 0.2], atol=1e-7)
+    # Pixel 1: 0.5 * 0.75 = 0.375; 0.04 * 0.75 + 0.5 * 0.25 = 0.155.
+    np.testing.assert_allclose(diffuse[0, 1], [0.375] * 3, atol=1e-7)
+    np.testing.assert_allclose(specular[0, 1], [0.155] * 3, atol=1e-7)
+
+
+def test_pbr_folder_decodes_srgb_basecolor_before_converting(tmp_path):
+    rng = np.random.default_rng(2)
+    folder = tmp_path / "src__Thing"
+    folder.mkdir()
+    base = write_image(folder / "basecolor.png", rng.uniform(0, 1, (8, 8, 3)))
+    normal = write_image(folder / "normal.png", (random_normals(rng, 8, 8) + 1) / 2)
+    rough = write_image(folder / "roughness.png", rng.uniform(0, 1, (8, 8)))
+    metal = write_image(folder / "metallic.png", (rng.uniform(0, 1, (8, 8)) > 0.5).astype(float))
+    (folder / "material.json").write_text(json.dumps({"normal_convention": "OpenGL (+Y)", "notes": ""}))
+    assert mat.detect_layout(folder) == "pbr"
+    sample = mat.load_material(folder)
+    lin = srgb_decode(base)
+    m = metal[..., :1]
+    np.testing.assert_allclose(sample.maps["diffuse"], lin * (1 - m), atol=1e-5)
+    np.testing.assert_allclose(sample.maps["specular"], 0.04 * (1 - m) + lin * m, atol=1e-5)
+    np.testing.assert_allclose(sample.maps["roughness"], rough, atol=1e-6)
+    np.testing.assert_allclose(sample.maps["normal"], decode_normal_codes(normal), atol=1e-5)
+
+
+def test_pbr_folder_follows_material_json(tmp_path):
+    rng = np.random.default_rng(3)
+    folder = tmp_path / "dx"
+    folder.mkdir()
+    write_image(folder / "basecolor.png", rng.uniform(0, 1, (4, 4, 3)))
+    normal = write_image(folder / "normal.png", (random_normals(rng, 4, 4) + 1) / 2)
+    write_image(folder / "roughness.png", rng.uniform(0, 1, (4, 4)))
+    write_image(folder / "metallic.png", np.ones((4, 4)))
+    (folder / "material.json").write_text(json.dumps(
+        {"normal_convention": "DirectX (-Y)", "notes": "metallic dropped: treat as dielectric."}))
+    sample = mat.load_material(folder)
+    expected = decode_normal_codes(normal) * np.array([1, -1, 1])
+    np.testing.assert_allclose(sample.maps["normal"], expected, atol=1e-5)
+    np.testing.assert_allclose(sample.maps["specular"], 0.04, atol=1e-6)  # metallic ignored
+
+
+def test_named_layout_ambientcg_dx_gloss(tmp_path):
+    rng = np.random.default_rng(4)
+    folder = tmp_path / "Metal_09"
+    folder.mkdir()
+    base = write_image(folder / "Metal_09_1K-PNG_Color.png", rng.uniform(0, 1, (4, 4, 3)))
+    normal = write_image(folder / "Metal_09_1K-PNG_NormalDX.png", (random_normals(rng, 4, 4) + 1) / 2)
+    gloss = write_image(folder / "Metal_09_1K-PNG_Gloss.png", rng.uniform(0, 1, (4, 4)))
+    metal = write_image(folder / "Metal_09_1K-PNG_Metalness.png", np.full((4, 4), 0.6))
+    # Distractors: a displacement map whose name contains "metal", an AO map and a preview.
+    write_image(folder / "Metal_09_1K-PNG_Displacement.png", np.zeros((4, 4)))
+    write_image(folder / "Metal_09_1K-PNG_AmbientOcclusion.png", np.zeros((4, 4)))
+    write_image(folder / "Metal_09.png", np.zeros((4, 4, 3)))
+    assert mat.detect_layout(folder) == "named"
+    sample = mat.load_material(folder)
+    lin, m = srgb_decode(base), metal[..., :1]
+    np.testing.assert_allclose(sample.maps["diffuse"], lin * (1 - m), atol=1e-5)
+    np.testing.assert_allclose(sample.maps["specular"], 0.04 * (1 - m) + lin * m, atol=1e-5)
+    np.testing.assert_allclose(sample.maps["roughness"], 1 - gloss, atol=1e-6)
+    np.testing.assert_allclose(sample.maps["normal"], decode_normal_codes(normal) * np.array([1, -1, 1]), atol=1e-5)
+
+
+def test_named_layout_packed_arm(tmp_path):
+    rng = np.random.default_rng(5)
+    folder = tmp_path / "rusty_metal_04"
+    folder.mkdir()
+    base = write_image(folder / "rusty_metal_04_diff_1k.png", rng.uniform(0, 1, (4, 4, 3)))
+    normal = write_image(folder / "rusty_metal_04_nor_gl_1k.png", (random_normals(rng, 4, 4) + 1) / 2)
+    arm = write_image(folder / "rusty_metal_04_arm_1k.png", rng.uniform(0, 1, (4, 4, 3)))
+    write_image(folder / "rusty_metal_04_disp_1k.png", np.zeros((4, 4)))
+    sample = mat.load_material(folder)
+    lin, rough, m = srgb_decode(base), arm[..., 1:2], arm[..., 2:3]
+    np.testing.assert_allclose(sample.maps["roughness"], rough, atol=1e-6)
+    np.testing.assert_allclose(sample.maps["diffuse"], lin * (1 - m), atol=1e-5)
+    np.testing.assert_allclose(sample.maps["specular"], 0.04 * (1 - m) + lin * m, atol=1e-5)
+    np.testing.assert_allclose(sample.maps["normal"], decode_normal_codes(normal), atol=1e-5)
+
+
+def test_named_layout_capture_output(tmp_path):
+    """capture writes {stem}_{map}.png with the conventions' encodings (sRGB diffuse/specular)."""
+    rng = np.random.default_rng(6)
+    folder = tmp_path / "out"
+    folder.mkdir()
+    d = write_image(folder / "photo_diffuse.png", rng.uniform(0, 1, (4, 4, 3)), bits=16)
+    n = write_image(folder / "photo_normal.png", (random_normals(rng, 4, 4) + 1) / 2, bits=16)
+    r = write_image(folder / "photo_roughness.png", rng.uniform(0, 1, (4, 4)), bits=16)
+    s = write_image(folder / "photo_specular.png", rng.uniform(0, 1, (4, 4, 3)), bits=16)
+    sample = mat.load_material(folder)
+    np.testing.assert_allclose(sample.maps["diffuse"], srgb_decode(d), atol=1e-5)
+    np.testing.assert_allclose(sample.maps["specular"], srgb_decode(s), atol=1e-5)
+    np.testing.assert_allclose(sample.maps["roughness"], r, atol=1e-6)
+    np.testing.assert_allclose(sample.maps["normal"], decode_normal_codes(n), atol=1e-5)
+
+
+def test_folder_with_mismatched_map_sizes_is_skipped(tmp_path):
+    folder = tmp_path / "m"
+    folder.mkdir()
+    for name in MAP_NAMES:
+        write_image(folder / f"{name}.png", np.full((8 if name != "specular" else 4, 8, 3), 0.5))
+    with pytest.raises(DatasetError, match="differ in size"):
+        mat.load_material(folder)
+
+
+def test_find_materials_mixes_strips_and_folders(tmp_path):
+    make_strip(tmp_path / "s.png", 4, render=False)
+    folder = tmp_path / "f"
+    folder.mkdir()
+    for name in MAP_NAMES:
+        write_image(folder / f"{name}.png", np.full((4, 4, 3), 0.5))
+    (tmp_path / "notes.txt").write_text("x")
+    (tmp_path / "empty_dir").mkdir()
+    found = mat.find_materials(tmp_path)
+    assert [p.name for p in found] == ["f", "s.png"]
+    assert mat.find_materials(folder) == [folder]
