@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import secrets
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -200,6 +201,9 @@ def _one_line(text: str) -> str:
     return "; ".join(line.strip() for line in text.splitlines() if line.strip()) or "unknown error"
 
 
+_OIIO_SIZE_LIMIT = re.compile(r"exceeds the .*limit.*claimed to be (\d+)x(\d+)", re.S)
+
+
 def _check_file(path: str) -> None:
     if not os.path.exists(path):
         raise ImageReadError(f"{path}: no such file")
@@ -212,9 +216,17 @@ def _check_file(path: str) -> None:
 def _open(path: str) -> oiio.ImageInput:
     _check_file(path)
     oiio.geterror()  # drop any stale global error so the message below is about this file
-    inp = oiio.ImageInput.open(path)
+    # Straight (unassociated) colour as stored: by default OIIO premultiplies PNG/WebP/TIFF colour
+    # by alpha, which would darken the photo where alpha < 1 once alpha is dropped.
+    config = oiio.ImageSpec()
+    config.attribute("oiio:UnassociatedAlpha", 1)
+    inp = oiio.ImageInput.open(path, config)
     if inp is None:
         reason = oiio.geterror()
+        claimed = _OIIO_SIZE_LIMIT.search(reason)
+        if claimed:  # OIIO's own guard (limits:imagesize_MB) fired on the header
+            w, h = claimed.groups()
+            raise ImageReadError(f"{path}: {w}x{h} pixels is over the limit of {max_pixels_limit()} pixels")
         if "could not find a format reader" in reason:
             ext = os.path.splitext(path)[1] or "(no extension)"
             raise ImageReadError(f"{path}: unsupported image format {ext}")
@@ -458,17 +470,21 @@ def _attribute_name(key: str) -> str:
     return key if ":" in key or key[:1].isupper() else f"surfacenet:{key}"
 
 
-def _attribute_value(value: Any) -> str | int | float:
+def _attribute_value(value: Any) -> str:
+    # Strings only: PNG keeps nothing else (its text chunks), and one type for every format
+    # means readers never need to know which file they are looking at.
+    if isinstance(value, str):
+        return value
     if isinstance(value, bool):
         return str(value).lower()
-    if isinstance(value, int | float | str):
-        return value
+    if isinstance(value, int | float):
+        return repr(value)
     return json.dumps(value, sort_keys=True, default=str)
 
 
 def _map_attributes(map_name: str, encoding: str, normal_convention: str,
-                    metadata: Mapping[str, Any] | None) -> dict[str, str | int | float]:
-    attrs: dict[str, str | int | float] = {
+                    metadata: Mapping[str, Any] | None) -> dict[str, str]:
+    attrs: dict[str, str] = {
         "Software": f"surfacenet {__version__}",
         "surfacenet:map": map_name,
         "surfacenet:encoding": encoding,
