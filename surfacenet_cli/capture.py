@@ -245,9 +245,13 @@ def collect_inputs(args: Sequence[str], *, recursive: bool = False, stdin: TextI
     return entries
 
 
+def _sort_key(entry: InputEntry) -> tuple[str, str]:
+    return os.path.normpath(entry.source), entry.source
+
+
 def shard_entries(entries: Sequence[InputEntry], index: int, count: int) -> list[InputEntry]:
     """The entries of shard ``index`` of ``count`` (see the module docstring), in their order."""
-    order = sorted(range(len(entries)), key=lambda k: (os.path.normpath(entries[k].source), k))
+    order = sorted(range(len(entries)), key=lambda k: _sort_key(entries[k]))
     keep = {k for rank, k in enumerate(order) if rank % count == index}
     return [e for k, e in enumerate(entries) if k in keep]
 
@@ -264,7 +268,7 @@ def find_conflicts(entries: Sequence[InputEntry], options: CaptureOptions) -> di
 
     Checked over the whole batch before sharding, so every shard reaches the same verdict.
     """
-    valid = sorted((e for e in entries if e.path is not None), key=lambda e: os.path.normpath(e.source))
+    valid = sorted((e for e in entries if e.path is not None), key=_sort_key)
     inputs = {os.path.realpath(e.path): e.source for e in valid}
     owner: dict[str, str] = {}
     conflicts: dict[str, str] = {}
