@@ -45,6 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import io as sio
 from ..colorspace import srgb_to_linear
 from ..conventions import CHANNEL_SLICES, MAP_NAMES, MAPS, TOTAL_CHANNELS, Encoding
 from ..errors import DatasetError, ImageReadError, SurfaceNetError
@@ -131,34 +132,23 @@ class MaterialSample:
 
 
 def read_pixels(path: str | Path) -> np.ndarray:
-    """Read an image's stored values, with no transfer function applied.
+    """Read an image's stored values, with no transfer function applied (:func:`io.read_pixels`).
 
     Returns:
         ``(H, W, C)`` float32: integer formats scaled to [0, 1], float formats as stored;
-        C is the file's channel count (alpha dropped for 2 and 4 channels).
+        C is the file's colour channel count (alpha dropped for 2 and 4 channels).
 
     Raises:
         ImageReadError: naming the file, when it is missing or cannot be decoded.
     """
-    import OpenImageIO as oiio
-
     path = Path(path)
     if not path.is_file():
         raise ImageReadError(f"{path}: no such file")
-    inp = oiio.ImageInput.open(str(path))
-    if inp is None:
-        raise ImageReadError(f"{path}: cannot read image ({oiio.geterror().strip() or 'unknown format'})")
-    try:
-        spec = inp.spec()
-        pixels = inp.read_image(0, 0, 0, spec.nchannels, "float")
-        error = inp.geterror()
-    finally:
-        inp.close()
-    if pixels is None or spec.width == 0 or spec.height == 0:
-        raise ImageReadError(f"{path}: cannot decode image ({error.strip() or 'no pixels'})")
-    pixels = np.asarray(pixels, dtype=np.float32).reshape(spec.height, spec.width, spec.nchannels)
-    if spec.nchannels in (2, 4):
-        pixels = pixels[..., : spec.nchannels - 1]
+    pixels = np.asarray(sio.read_pixels(path), dtype=np.float32)
+    if pixels.ndim == 2:
+        pixels = pixels[:, :, None]
+    if pixels.shape[-1] in (2, 4):
+        pixels = pixels[..., : pixels.shape[-1] - 1]
     if not np.all(np.isfinite(pixels)):
         raise ImageReadError(f"{path}: image has non-finite values")
     return pixels
@@ -422,9 +412,25 @@ def _renders(folder: Path) -> list[np.ndarray]:
     return [np.clip(_channels(read_pixels(p), 3), 0.0, 1.0) for p in candidates]
 
 
+def _written_by_surfacenet(path: Path) -> bool:
+    try:
+        return "surfacenet:encoding" in sio.read_metadata(path)
+    except SurfaceNetError:
+        return False
+
+
 def _load_authors(folder: Path, encoding: Mapping[str, Encoding]) -> MaterialSample:
     files = _image_files(folder)
-    maps = {name: _decode_file(_exact(files, name), name, encoding[name]) for name in MAP_NAMES}
+    maps = {}
+    for name in MAP_NAMES:
+        path = _exact(files, name)
+        if _written_by_surfacenet(path):
+            # Our own files (``surfacenet synth``, io.write_map) declare their encoding: the
+            # conventions' (sRGB diffuse/specular in PNG), not the dataset's.
+            values = sio.read_map(path, name)
+            maps[name] = normalize_normals(values) if name == "normal" else np.clip(values, 0.0, 1.0)
+        else:
+            maps[name] = _decode_file(path, name, encoding[name])
     _check_sizes(maps, folder)
     renders = _renders(folder)
     return MaterialSample(
@@ -512,15 +518,16 @@ def _load_named(folder: Path, default_normal_convention: str) -> MaterialSample:
     if "diffuse" in by_role and "specular" in by_role:
         # Specular/gloss workflow (also capture's own output): maps are stored as the
         # conventions say (diffuse and specular sRGB-encoded in 8/16-bit files).
+        # io.read_map honours the encoding / normal convention a file's metadata declares.
         maps = {
-            "diffuse": _decode_file(by_role["diffuse"], "diffuse", MAPS["diffuse"].integer_encoding),
-            "normal": _decode_file(normal, "normal", "normal", normal_convention=convention),
-            "specular": _decode_file(by_role["specular"], "specular", MAPS["specular"].integer_encoding),
+            "diffuse": np.clip(sio.read_map(by_role["diffuse"], "diffuse"), 0.0, 1.0),
+            "normal": normalize_normals(sio.read_map(normal, "normal", normal_convention=convention)),
+            "specular": np.clip(sio.read_map(by_role["specular"], "specular"), 0.0, 1.0),
         }
         if "roughness" in by_role:
-            maps["roughness"] = _decode_file(by_role["roughness"], "roughness", "linear")
+            maps["roughness"] = np.clip(sio.read_map(by_role["roughness"], "roughness"), 0.0, 1.0)
         elif "gloss" in by_role:
-            maps["roughness"] = 1.0 - _decode_file(by_role["gloss"], "roughness", "linear")
+            maps["roughness"] = 1.0 - np.clip(sio.read_map(by_role["gloss"], "roughness"), 0.0, 1.0)
         else:
             raise DatasetError(f"{folder}: no roughness or gloss map")
         _check_sizes(maps, folder)

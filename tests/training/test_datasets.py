@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import warnings
+from itertools import islice
 from pathlib import Path
 
 import numpy as np
@@ -294,3 +295,213 @@ def test_find_materials_mixes_strips_and_folders(tmp_path):
     found = mat.find_materials(tmp_path)
     assert [p.name for p in found] == ["f", "s.png"]
     assert mat.find_materials(folder) == [folder]
+
+
+def test_folder_written_by_surfacenet_uses_its_declared_encoding(tmp_path):
+    """``surfacenet synth`` writes diffuse.png etc. through io.write_map (sRGB diffuse): the file
+    metadata wins over the dataset encoding of the authors' layout."""
+    from surfacenet_cli import io as sio
+
+    rng = np.random.default_rng(7)
+    folder = tmp_path / "synth_0"
+    folder.mkdir()
+    maps = {
+        "diffuse": rng.uniform(0.1, 0.9, (8, 8, 3)).astype(np.float32),
+        "normal": random_normals(rng, 8, 8).astype(np.float32),
+        "roughness": rng.uniform(0, 1, (8, 8, 1)).astype(np.float32),
+        "specular": rng.uniform(0.02, 0.08, (8, 8, 3)).astype(np.float32),
+    }
+    for name, values in maps.items():
+        sio.write_map(folder / f"{name}.png", name, values, fmt="png16")
+    sample = mat.load_material(folder)
+    for name in MAP_NAMES:
+        np.testing.assert_allclose(sample.maps[name], maps[name], atol=2e-4, err_msg=name)
+
+
+# ------------------------------------------------------------------ geometry (torch)
+
+torch = pytest.importorskip("torch")
+datasets = pytest.importorskip("surfacenet_cli.training.datasets")
+render_mod = pytest.importorskip("surfacenet_cli.training.render")
+
+GEOMETRIES = [
+    datasets.Geometry(hflip=h, vflip=v, quarter_turns=k) for h in (False, True) for v in (False, True) for k in range(4)
+]
+
+
+def random_svbrdf(seed: int, size: int, batch: int = 1) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    n = torch.cat([torch.rand(batch, 2, size, size, generator=g) * 1.2 - 0.6, torch.ones(batch, 1, size, size)], 1)
+    n = n / n.norm(dim=1, keepdim=True)
+    return torch.cat([
+        torch.rand(batch, 3, size, size, generator=g),
+        n,
+        torch.rand(batch, 1, size, size, generator=g) * 0.8 + 0.1,
+        torch.rand(batch, 3, size, size, generator=g) * 0.3,
+    ], 1)
+
+
+def normals_from_height(h: np.ndarray) -> np.ndarray:
+    """float64 normals of a height field; x = columns (right), y = up = minus rows."""
+    dh_drow, dh_dcol = np.gradient(h)
+    n = np.stack([-dh_dcol, dh_drow, np.ones_like(h)], axis=-1)  # dh/dy = -dh/drow
+    return n / np.linalg.norm(n, axis=-1, keepdims=True)
+
+
+def numpy_geometry(a: np.ndarray, g) -> np.ndarray:
+    """The same geometry on a scalar (H, W) field, with numpy (independent of apply_geometry)."""
+    if g.hflip:
+        a = a[:, ::-1]
+    if g.vflip:
+        a = a[::-1, :]
+    return np.rot90(a, g.quarter_turns)
+
+
+@pytest.mark.parametrize("geometry", GEOMETRIES, ids=str)
+def test_normals_turn_like_the_normals_of_a_turned_height_field(geometry):
+    yy, xx = np.mgrid[0:12, 0:12] / 12.0
+    height = np.sin(3 * xx + 1) * np.cos(2 * yy) + 0.5 * xx * yy**2
+    svbrdf = torch.zeros(1, 10, 12, 12, dtype=torch.float64)
+    svbrdf[0, CHANNEL_SLICES["normal"]] = torch.from_numpy(np.moveaxis(normals_from_height(height), -1, 0).copy())
+    turned = datasets.apply_geometry(svbrdf, geometry, svbrdf=True)[0, CHANNEL_SLICES["normal"]].numpy()
+    expected = normals_from_height(np.ascontiguousarray(numpy_geometry(height, geometry)))
+    np.testing.assert_allclose(np.moveaxis(turned, 0, -1), expected, atol=1e-12)
+
+
+@pytest.mark.parametrize("geometry", GEOMETRIES, ids=str)
+def test_rendering_commutes_with_flips_and_turns_under_a_centred_flash(geometry):
+    svbrdf = random_svbrdf(0, 16).double()
+    scene = render_mod.flash_scene(1)
+    rendered_then_turned = datasets.apply_geometry(render_mod.render(svbrdf, scene), geometry, svbrdf=False)
+    turned_then_rendered = render_mod.render(datasets.apply_geometry(svbrdf, geometry, svbrdf=True), scene)
+    np.testing.assert_allclose(turned_then_rendered.numpy(), rendered_then_turned.numpy(), rtol=1e-5, atol=1e-7)
+
+
+def test_turning_normals_without_the_normal_fix_would_break_the_shading():
+    """The commutation test can fail: rotating the grid alone changes the shading."""
+    svbrdf = random_svbrdf(1, 16)
+    scene = render_mod.flash_scene(1)
+    g = datasets.Geometry(quarter_turns=1)
+    grid_only = torch.rot90(svbrdf, 1, dims=(-2, -1))
+    expected = datasets.apply_geometry(render_mod.render(svbrdf, scene), g, svbrdf=False)
+    assert (render_mod.render(grid_only, scene) - expected).abs().max() > 1e-2
+
+
+def test_augment_keeps_photo_and_maps_aligned_and_normals_unit():
+    svbrdf = random_svbrdf(2, 40)[0]
+    # A stored "photo" equal to the diffuse map: after augmentation it must still equal the
+    # augmented diffuse map (same window, same geometry).
+    photo = svbrdf[:3].clone()
+    for seed in range(6):
+        g = torch.Generator().manual_seed(seed)
+        maps, image = datasets.augment(svbrdf, photo, crop_size=16, generator=g, scale_range=(0.7, 1.8))
+        assert maps.shape == (10, 16, 16) and image.shape == (3, 16, 16)
+        torch.testing.assert_close(image, maps[:3], atol=1e-6, rtol=0)
+        torch.testing.assert_close(maps[CHANNEL_SLICES["normal"]].norm(dim=0), torch.ones(16, 16))
+    # A photo at twice the maps' resolution is cut at the same relative window.
+    smooth = torch.nn.functional.interpolate(random_svbrdf(3, 5)[:, :3], size=(40, 40), mode="bilinear")[0]
+    svbrdf[:3] = smooth
+    photo = torch.nn.functional.interpolate(smooth[None], size=(80, 80), mode="bilinear")[0]
+    for seed in range(6):
+        g = torch.Generator().manual_seed(seed)
+        maps, image = datasets.augment(svbrdf, photo, crop_size=16, generator=g)
+        assert float((image - maps[:3]).abs().mean()) < 0.008  # one map pixel off gives > 0.02
+    g = torch.Generator().manual_seed(0)
+    maps, _ = datasets.augment(svbrdf, crop_size=16, generator=g, scale_range=(1.5, 2.5))
+    assert maps.shape == (10, 16, 16)
+    torch.testing.assert_close(maps[CHANNEL_SLICES["normal"]].norm(dim=0), torch.ones(16, 16))
+
+
+def test_random_window_scale_and_bounds():
+    g = torch.Generator().manual_seed(0)
+    for _ in range(50):
+        top, left, side = datasets.random_window(30, 50, 10, (0.5, 2.0), g)
+        assert 5 <= side <= 20 and 0 <= top <= 30 - side and 0 <= left <= 50 - side
+    assert datasets.random_window(8, 8, 16, (1.0, 1.0), g) == (0, 0, 8)  # small images are upsampled
+
+
+# ------------------------------------------------------------------ datasets (torch)
+
+
+def test_render_inputs_is_a_seeded_photo_batch():
+    svbrdf = random_svbrdf(3, 16, batch=3)
+    a = datasets.render_inputs(svbrdf, generator=torch.Generator().manual_seed(5), natural_fraction=0.5)
+    b = datasets.render_inputs(svbrdf, generator=torch.Generator().manual_seed(5), natural_fraction=0.5)
+    c = datasets.render_inputs(svbrdf, generator=torch.Generator().manual_seed(6), natural_fraction=0.5)
+    assert a.shape == (3, 3, 16, 16) and a.dtype == torch.float32
+    assert 0 <= float(a.min()) and float(a.max()) <= 1
+    torch.testing.assert_close(a, b)
+    assert not torch.equal(a, c)
+    natural = datasets.render_inputs(svbrdf, generator=torch.Generator().manual_seed(5), natural_fraction=1.0)
+    assert natural.shape == a.shape and float(natural.std()) > 0
+
+
+def test_material_dataset_items(tmp_path):
+    make_strip(tmp_path / "a.png", 24, render=True, seed=1)
+    make_strip(tmp_path / "b.png", 24, render=False, seed=2)
+    ds = datasets.MaterialDataset.from_paths(tmp_path, crop_size=16, image="none", seed=3, samples_per_epoch=5)
+    assert len(ds) == 5
+    item = ds[0]
+    assert set(item) == {"svbrdf", "name"} and item["svbrdf"].shape == (10, 16, 16)
+    torch.testing.assert_close(ds[1]["svbrdf"], ds[1]["svbrdf"])  # seeded: item i is fixed
+    assert [ds[i]["name"] for i in range(4)] == ["a", "b", "a", "b"]
+    rendered = datasets.MaterialDataset.from_paths(tmp_path, crop_size=16, image="render", seed=3)
+    item = rendered[1]
+    assert item["image"].shape == (3, 16, 16) and 0 <= float(item["image"].min()) <= float(item["image"].max()) <= 1
+    batch = torch.utils.data.default_collate([rendered[0], rendered[1]])
+    assert batch["svbrdf"].shape == (2, 10, 16, 16) and batch["image"].shape == (2, 3, 16, 16)
+    messages = []
+    with pytest.warns(UserWarning, match=r"b\.png.*no stored photo"):
+        stored = datasets.MaterialDataset.from_paths(tmp_path, crop_size=16, image="stored", on_skip=messages.append)
+    assert stored.names == ["a"] and stored[0]["image"].shape == (3, 16, 16)
+
+
+def test_material_dataset_with_nothing_usable_is_an_error(tmp_path):
+    make_strip(tmp_path / "b.png", 8, render=False)
+    with pytest.warns(UserWarning), pytest.raises(DatasetError):
+        datasets.MaterialDataset.from_paths(tmp_path, crop_size=8, image="stored")
+
+
+def test_procedural_stream_is_seeded_and_worker_sharded():
+    kwargs = dict(size=32, crop_size=24, seed=11, image="none")
+    first = [item["name"] for item in islice(datasets.ProceduralDataset(**kwargs), 3)]
+    again = [item for item in islice(datasets.ProceduralDataset(**kwargs), 3)]
+    assert first == ["procedural_11", "procedural_12", "procedural_13"]
+    assert [i["name"] for i in again] == first
+    assert again[0]["svbrdf"].shape == (10, 24, 24)
+    loader = torch.utils.data.DataLoader(datasets.ProceduralDataset(**kwargs), batch_size=None, num_workers=2)
+    names = [item["name"] for item in islice(loader, 6)]
+    assert sorted(names) == [f"procedural_{11 + j}" for j in range(6)]  # no duplicates across workers
+
+
+def test_procedural_pool_and_disk_cache(tmp_path):
+    ds = datasets.ProceduralDataset(size=32, crop_size=32, seed=0, pool_size=2, cache_dir=tmp_path, image="render",
+                                    flips=False, rotations=False)
+    items = [item for item in islice(ds, 4)]
+    assert [i["name"] for i in items] == ["procedural_0", "procedural_1", "procedural_0", "procedural_1"]
+    torch.testing.assert_close(items[0]["svbrdf"], items[2]["svbrdf"])
+    assert items[0]["image"].shape == (3, 32, 32)
+    assert len(list(tmp_path.glob("*.npz"))) == 2
+    reloaded = datasets.ProceduralDataset(size=32, crop_size=32, seed=0, pool_size=2, cache_dir=tmp_path,
+                                          image="none", flips=False, rotations=False)
+    torch.testing.assert_close(next(iter(reloaded))["svbrdf"], items[0]["svbrdf"], atol=1e-3, rtol=1e-3)
+
+
+def test_real_photo_dataset_skips_unreadable_files(tmp_path):
+    rng = np.random.default_rng(8)
+    (tmp_path / "sub").mkdir()
+    stored = write_image(tmp_path / "p1.png", rng.uniform(0, 1, (20, 30, 3)))
+    write_image(tmp_path / "sub" / "p2.png", rng.uniform(0, 1, (16, 18, 3)))
+    (tmp_path / "broken.jpg").write_bytes(b"\xff\xd8\xff garbage")
+    messages = []
+    ds = datasets.RealPhotoDataset(tmp_path, crop_size=16, seed=0, on_skip=messages.append)
+    assert ds.names == ["p1", "p2"] and len(messages) == 1 and "broken.jpg" in messages[0]
+    for i in range(len(ds)):
+        item = ds[i]
+        assert set(item) == {"image", "name"} and item["image"].shape == (3, 16, 16)
+    # Without resizing, a crop holds the stored sRGB values (the 8-bit PNG round trip).
+    ds = datasets.RealPhotoDataset(tmp_path / "p1.png", crop_size=20, resize_to=20, flips=False, rotations=False)
+    crop = ds[0]["image"].numpy()
+    assert any(np.allclose(np.moveaxis(crop, 0, -1), stored[:, x : x + 20], atol=2e-3) for x in range(11))
+    with pytest.raises(DatasetError):
+        datasets.RealPhotoDataset(tmp_path / "broken.jpg", crop_size=16, on_skip=lambda m: None)

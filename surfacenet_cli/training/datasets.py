@@ -1,0 +1,624 @@
+"""Torch datasets for training and validation, and the on-the-fly input renderer.
+
+Items are dicts::
+
+    {"svbrdf": (10, S, S) float32 in the conventions (surfacenet_cli.conventions),
+     "image":  (3, S, S) float32 photo, sRGB-encoded in [0, 1]   (when the dataset makes one),
+     "name":   str}
+
+Real photos without ground truth yield ``{"image", "name"}`` only.
+
+Augmentation (:func:`augment`) crops a random window (random scale: the window is
+``scale * S`` source pixels, resampled to ``S``), flips and rotates by multiples of 90°, applying
+the same geometry to the maps and to any stored photo. Normals are vectors in the image plane
+(x right, y up, row 0 at the top), so they turn with the image: a horizontal flip negates
+``n_x``, a vertical flip ``n_y``, and a counter-clockwise quarter turn maps
+``(n_x, n_y) -> (-n_y, n_x)``.
+
+Inputs are rendered either per sample on the CPU (``image="render"``) or, faster on a GPU, per
+batch on the device: build the dataset with ``image="none"`` and call :func:`render_inputs` on
+each batch of maps.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import warnings
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch.utils.data import Dataset, IterableDataset, get_worker_info
+
+from ..conventions import CHANNEL_SLICES, TOTAL_CHANNELS
+from ..errors import DatasetError, SurfaceNetError
+from . import render as _render
+from .materials import IMAGE_EXTENSIONS, MaterialSample, load_materials
+
+__all__ = [
+    "ImageMode",
+    "Geometry",
+    "apply_geometry",
+    "random_geometry",
+    "random_window",
+    "crop_resize",
+    "augment",
+    "render_inputs",
+    "MaterialDataset",
+    "ProceduralDataset",
+    "RealPhotoDataset",
+    "list_images",
+]
+
+#: Where an item's ``image`` comes from: rendered on the CPU per sample, the material's stored
+#: photo (a 5-tile strip's render), or none (maps only; render per batch with render_inputs).
+ImageMode = Literal["render", "stored", "none"]
+_IMAGE_MODES = ("render", "stored", "none")
+
+_NX = CHANNEL_SLICES["normal"].start
+_NY = _NX + 1
+
+
+# ------------------------------------------------------------------------------- geometry
+
+
+@dataclass(frozen=True)
+class Geometry:
+    """A flip/rotation of the image grid: horizontal flip, then vertical flip, then ``quarter_turns``
+    counter-clockwise quarter turns (as displayed, row 0 at the top)."""
+
+    hflip: bool = False
+    vflip: bool = False
+    quarter_turns: int = 0
+
+
+def apply_geometry(x: torch.Tensor, geometry: Geometry, *, svbrdf: bool) -> torch.Tensor:
+    """Flip/rotate ``(..., C, H, W)``; when ``svbrdf`` is True (C = 10) the normals turn too.
+
+    Returns a new tensor (the input is not modified).
+    """
+    if svbrdf and x.shape[-3] != TOTAL_CHANNELS:
+        raise ValueError(f"svbrdf must have {TOTAL_CHANNELS} channels, got shape {tuple(x.shape)}")
+    out = x
+    if geometry.hflip:
+        out = out.flip(-1)
+        if svbrdf:
+            out = out.clone()
+            out[..., _NX, :, :] = -out[..., _NX, :, :]
+    if geometry.vflip:
+        out = out.flip(-2)
+        if svbrdf:
+            out = out.clone()
+            out[..., _NY, :, :] = -out[..., _NY, :, :]
+    k = geometry.quarter_turns % 4
+    if k:
+        # torch.rot90 over (rows, columns) turns the picture counter-clockwise as displayed.
+        out = torch.rot90(out, k, dims=(-2, -1))
+        if svbrdf:
+            nx, ny = out[..., _NX, :, :].clone(), out[..., _NY, :, :].clone()
+            c, s = ((1, 0), (0, 1), (-1, 0), (0, -1))[k]
+            out = out.clone()
+            out[..., _NX, :, :] = c * nx - s * ny
+            out[..., _NY, :, :] = s * nx + c * ny
+    return out if out is not x else x.clone()
+
+
+def random_geometry(generator: torch.Generator | None, *, flips: bool = True, rotations: bool = True) -> Geometry:
+    """A uniformly random element of the flip/rotation group allowed."""
+    draws = torch.randint(0, 2, (2,), generator=generator).tolist()
+    turns = int(torch.randint(0, 4, (1,), generator=generator).item())
+    return Geometry(
+        hflip=bool(draws[0]) and flips,
+        vflip=bool(draws[1]) and flips,
+        quarter_turns=turns if rotations else 0,
+    )
+
+
+def random_window(
+    height: int,
+    width: int,
+    crop_size: int,
+    scale_range: tuple[float, float],
+    generator: torch.Generator | None,
+) -> tuple[int, int, int]:
+    """A random square window ``(top, left, side)`` of a ``height x width`` image.
+
+    ``side = round(scale * crop_size)`` with ``scale`` log-uniform in ``scale_range``, capped at the
+    image's smaller side (a smaller image is then upsampled to the crop).
+    """
+    lo, hi = scale_range
+    if not 0 < lo <= hi:
+        raise ValueError(f"scale_range must satisfy 0 < low <= high, got {scale_range}")
+    u = float(torch.rand((), generator=generator))
+    scale = math.exp(math.log(lo) + (math.log(hi) - math.log(lo)) * u)
+    side = max(1, min(round(scale * crop_size), height, width))
+    top = int(torch.randint(0, height - side + 1, (1,), generator=generator))
+    left = int(torch.randint(0, width - side + 1, (1,), generator=generator))
+    return top, left, side
+
+
+def crop_resize(x: torch.Tensor, top: int, left: int, side: int, size: int, *, svbrdf: bool = False) -> torch.Tensor:
+    """Crop ``(C, H, W)`` to the square window and resample it to ``size`` (antialiased bilinear);
+    normals are renormalised when ``svbrdf`` is True."""
+    out = x[..., top : top + side, left : left + side].float()
+    if side != size:
+        out = F.interpolate(out[None], size=(size, size), mode="bilinear", align_corners=False,
+                            antialias=side > size)[0]
+        if svbrdf:
+            out = _renormalise(out)
+    return out.contiguous()
+
+
+def _renormalise(svbrdf: torch.Tensor) -> torch.Tensor:
+    sl = CHANNEL_SLICES["normal"]
+    normal = svbrdf[..., sl, :, :]
+    normal = torch.cat([normal[..., :2, :, :], normal[..., 2:3, :, :].clamp_min(1e-3)], dim=-3)
+    out = svbrdf.clone()
+    out[..., sl, :, :] = normal / normal.norm(dim=-3, keepdim=True)
+    for name in ("diffuse", "roughness", "specular"):
+        out[..., CHANNEL_SLICES[name], :, :] = out[..., CHANNEL_SLICES[name], :, :].clamp(0.0, 1.0)
+    return out
+
+
+def augment(
+    svbrdf: torch.Tensor,
+    image: torch.Tensor | None = None,
+    *,
+    crop_size: int,
+    generator: torch.Generator | None = None,
+    scale_range: tuple[float, float] = (1.0, 1.0),
+    flips: bool = True,
+    rotations: bool = True,
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Random window, flips and quarter turns, the same for the maps and the photo.
+
+    Args:
+        svbrdf: ``(10, H, W)`` maps in the conventions.
+        image: optional ``(3, h, w)`` photo of the same material; it may have another resolution
+            than the maps (the window is taken at the same relative position).
+        crop_size: output side S.
+
+    Returns:
+        ``((10, S, S) float32, (3, S, S) float32 or None)``.
+    """
+    h, w = svbrdf.shape[-2:]
+    top, left, side = random_window(h, w, crop_size, scale_range, generator)
+    geometry = random_geometry(generator, flips=flips, rotations=rotations)
+    maps = apply_geometry(crop_resize(svbrdf, top, left, side, crop_size, svbrdf=True), geometry, svbrdf=True)
+    photo = None
+    if image is not None:
+        ih, iw = image.shape[-2:]
+        fy, fx = ih / h, iw / w
+        itop, ileft = round(top * fy), round(left * fx)
+        iside = max(1, min(round(side * fy), ih - itop, iw - ileft))
+        photo = apply_geometry(crop_resize(image, itop, ileft, iside, crop_size), geometry, svbrdf=False)
+        photo = photo.clamp(0.0, 1.0)
+    return maps, photo
+
+
+# ---------------------------------------------------------------------------- rendering
+
+
+def render_inputs(
+    svbrdf: torch.Tensor,
+    *,
+    generator: torch.Generator | None = None,
+    natural_fraction: float = 0.0,
+    spread=None,
+    photo: bool = True,
+    **photo_options,
+) -> torch.Tensor:
+    """Training photos of a batch of materials under random scenes, on the maps' device.
+
+    Scenes come from :func:`render.sample_scenes` (flash over the fitted spread; natural light
+    for ``natural_fraction`` of the items), camera settings from
+    :func:`render.sample_photo_params` (exposure, white balance, sensor noise, JPEG), and the
+    radiance becomes a photo through :func:`render.to_photo`.
+
+    Args:
+        svbrdf: ``(B, 10, H, W)`` maps (any device; rendering runs there in float32).
+        generator: a CPU ``torch.Generator``: every random draw comes from it, so a seed fixes
+            the batch's photos (the sensor noise is drawn on the device from a seed taken from
+            it).
+        natural_fraction: share of items lit by natural light instead of the flash.
+        spread: a :class:`render.FlashSpread` (default: the fitted one).
+        photo: False returns the linear radiance instead of a photo.
+        **photo_options: passed to :func:`render.sample_photo_params` (e.g. ``jpeg_probability``).
+
+    Returns:
+        ``(B, 3, H, W)`` float32 sRGB photo in [0, 1] (or linear radiance).
+    """
+    if svbrdf.ndim != 4 or svbrdf.shape[1] != TOTAL_CHANNELS:
+        raise ValueError(f"svbrdf must be (B, {TOTAL_CHANNELS}, H, W), got {tuple(svbrdf.shape)}")
+    device = svbrdf.device
+    b = svbrdf.shape[0]
+    kwargs = {} if spread is None else {"spread": spread}
+    scenes = _render.sample_scenes(b, generator=generator, device=device, natural_fraction=natural_fraction, **kwargs)
+    radiance = _render.render(svbrdf, scenes)
+    if not photo:
+        return radiance.float()
+    params = _render.sample_photo_params(b, generator=generator, device=device, **photo_options)
+    noise_seed = int(torch.randint(0, 2**62, (1,), generator=generator))
+    noise_generator = torch.Generator(device=device).manual_seed(noise_seed)
+    return _render.to_photo(radiance, generator=noise_generator, **params.as_kwargs())
+
+
+# ---------------------------------------------------------------------------- datasets
+
+
+def _item_generator(seed: int | None, *keys: int) -> torch.Generator:
+    """A generator for one item: from ``(seed, keys)`` when seeded, else from the global RNG
+    (which the DataLoader seeds per worker from the main process's RNG)."""
+    if seed is None:
+        value = int(torch.randint(0, 2**62, (1,)))
+    else:
+        value = int(np.random.SeedSequence([seed, *keys]).generate_state(1, dtype=np.uint64)[0] >> 2)
+    return torch.Generator().manual_seed(value)
+
+
+def _check_mode(image: str) -> None:
+    if image not in _IMAGE_MODES:
+        raise ValueError(f"unknown image mode {image!r}; valid: {', '.join(_IMAGE_MODES)}")
+
+
+def _to_chw(array: np.ndarray, dtype: torch.dtype) -> torch.Tensor:
+    return torch.from_numpy(np.ascontiguousarray(np.moveaxis(array, -1, 0))).to(dtype)
+
+
+class MaterialDataset(Dataset):
+    """Ground-truth materials (strips, material folders) as random training crops.
+
+    Args:
+        materials: loaded materials (see :func:`materials.load_materials` or :meth:`from_paths`).
+        crop_size: side S of the items.
+        image: ``render`` (photo rendered per item on the CPU), ``stored`` (the material's own
+            photo, e.g. a 5-tile strip's render; materials without one are skipped with a
+            warning) or ``none`` (maps only).
+        scale_range: window side / S, log-uniform (1, 1 = plain crops as the paper's 288 -> 256).
+        flips, rotations: random flips / quarter turns.
+        natural_fraction: share of natural-light renders (``image="render"``).
+        seed: None = random every time (seeded per worker by the DataLoader); an int = item
+            ``i`` is always the same crop and photo (for validation).
+        samples_per_epoch: ``len()``; item ``i`` uses material ``i % len(materials)``.
+        storage_dtype: dtype the maps are kept in (float16 halves the memory of big sets).
+
+    Attributes:
+        skipped: messages about materials that were left out.
+    """
+
+    def __init__(
+        self,
+        materials: Sequence[MaterialSample],
+        *,
+        crop_size: int = 256,
+        image: ImageMode = "render",
+        scale_range: tuple[float, float] = (1.0, 1.0),
+        flips: bool = True,
+        rotations: bool = True,
+        natural_fraction: float = 0.0,
+        seed: int | None = None,
+        samples_per_epoch: int | None = None,
+        storage_dtype: torch.dtype = torch.float16,
+        render_options: dict | None = None,
+        skipped: Sequence[str] = (),
+    ) -> None:
+        _check_mode(image)
+        self.skipped = list(skipped)
+        usable = []
+        for material in materials:
+            if image == "stored" and material.image is None:
+                message = f"{material.source or material.name}: has no stored photo (image='stored')"
+                self.skipped.append(message)
+                warnings.warn(f"skipped {message}", stacklevel=2)
+                continue
+            usable.append(material)
+        if not usable:
+            raise DatasetError("no usable material for the dataset" + (f" ({len(self.skipped)} skipped)"
+                                                                       if self.skipped else ""))
+        self.names = [m.name for m in usable]
+        self.maps = [_to_chw(m.stacked(), storage_dtype) for m in usable]
+        self.images = [None if m.image is None else _to_chw(m.image, storage_dtype) for m in usable]
+        self.crop_size = crop_size
+        self.image = image
+        self.scale_range = scale_range
+        self.flips = flips
+        self.rotations = rotations
+        self.natural_fraction = natural_fraction
+        self.seed = seed
+        self.samples_per_epoch = samples_per_epoch
+        self.render_options = dict(render_options or {})
+
+    @classmethod
+    def from_paths(
+        cls,
+        paths: str | Path | Iterable[str | Path],
+        *,
+        names: Iterable[str] | None = None,
+        max_size: int | None = None,
+        on_skip: Callable[[str], None] | None = None,
+        **kwargs,
+    ) -> MaterialDataset:
+        """Load strips / material folders (see :func:`materials.load_materials`) into a dataset."""
+        materials, skipped = load_materials(paths, names=names, max_size=max_size, on_skip=on_skip)
+        return cls(materials, skipped=skipped, **kwargs)
+
+    def __len__(self) -> int:
+        return self.samples_per_epoch if self.samples_per_epoch is not None else len(self.maps)
+
+    def __getitem__(self, index: int) -> dict:
+        if not 0 <= index < len(self):
+            raise IndexError(index)
+        k = index % len(self.maps)
+        generator = _item_generator(self.seed, index)
+        stored = self.images[k] if self.image == "stored" else None
+        svbrdf, photo = augment(
+            self.maps[k].float(),
+            None if stored is None else stored.float(),
+            crop_size=self.crop_size,
+            generator=generator,
+            scale_range=self.scale_range,
+            flips=self.flips,
+            rotations=self.rotations,
+        )
+        item = {"svbrdf": svbrdf, "name": self.names[k]}
+        if self.image == "render":
+            with torch.no_grad():
+                photo = render_inputs(svbrdf[None], generator=generator, natural_fraction=self.natural_fraction,
+                                      **self.render_options)[0]
+        if photo is not None:
+            item["image"] = photo
+        return item
+
+
+class ProceduralDataset(IterableDataset):
+    """An endless stream of procedural materials (:func:`procedural.generate_material`).
+
+    Material seeds are ``seed + j`` for ``j = 0, 1, 2, ...`` (or ``seed + j % pool_size`` with a
+    finite pool), dealt round-robin to the DataLoader workers and distributed ranks, so that no two
+    workers make the same material and a seed reproduces the stream for a given number of
+    workers and ranks.
+
+    Args:
+        size: side at which materials are generated (crops of ``crop_size`` are taken from it).
+        crop_size: side S of the items.
+        seed: base seed; None draws one from the global RNG (a different stream each run).
+        families: restrict to these procedural families (None = all, the generator picks).
+        pool_size: None = a new material every item; N = cycle over N materials, cached in
+            memory once made (each worker keeps its share).
+        cache_dir: also keep made materials as ``.npz`` files there (shared between workers
+            and runs; written atomically).
+        image, scale_range, flips, rotations, natural_fraction: as :class:`MaterialDataset`.
+        rank, world_size: this process's share in distributed training.
+    """
+
+    def __init__(
+        self,
+        *,
+        size: int = 288,
+        crop_size: int = 256,
+        seed: int | None = 0,
+        families: Sequence[str] | None = None,
+        pool_size: int | None = None,
+        cache_dir: str | Path | None = None,
+        image: ImageMode = "render",
+        scale_range: tuple[float, float] = (1.0, 1.0),
+        flips: bool = True,
+        rotations: bool = True,
+        natural_fraction: float = 0.0,
+        rank: int = 0,
+        world_size: int = 1,
+        render_options: dict | None = None,
+    ) -> None:
+        _check_mode(image)
+        if image == "stored":
+            raise ValueError("procedural materials have no stored photo; use image='render' or 'none'")
+        if crop_size > size:
+            raise ValueError(f"crop_size {crop_size} exceeds the generated size {size}")
+        if pool_size is not None and pool_size < 1:
+            raise ValueError(f"pool_size must be >= 1, got {pool_size}")
+        from . import procedural
+
+        if families is not None:
+            unknown = [f for f in families if f not in procedural.FAMILIES]
+            if unknown:
+                raise ValueError(
+                    f"unknown procedural famil{'ies' if len(unknown) > 1 else 'y'} {', '.join(unknown)}; "
+                    f"valid: {', '.join(procedural.FAMILIES)}"
+                )
+        self.size = size
+        self.crop_size = crop_size
+        self.seed = seed
+        self.families = None if families is None else list(families)
+        self.pool_size = pool_size
+        self.cache_dir = None if cache_dir is None else Path(cache_dir)
+        self.image = image
+        self.scale_range = scale_range
+        self.flips = flips
+        self.rotations = rotations
+        self.natural_fraction = natural_fraction
+        self.rank = rank
+        self.world_size = world_size
+        self.render_options = dict(render_options or {})
+        self._cache: dict[int, torch.Tensor] = {}
+
+    def material(self, material_seed: int) -> torch.Tensor:
+        """The ``(10, size, size)`` float32 maps of one material seed (cached when pooled)."""
+        if material_seed in self._cache:
+            return self._cache[material_seed]
+        maps = self._load_cached(material_seed)
+        if maps is None:
+            from . import procedural
+
+            family = None
+            if self.families is not None:
+                family = self.families[material_seed % len(self.families)]
+            material = procedural.generate_material(material_seed, self.size, family=family)
+            maps = procedural.to_svbrdf_tensor(material).float()
+            self._store_cached(material_seed, maps)
+        if self.pool_size is not None:
+            self._cache[material_seed] = maps
+        return maps
+
+    def _cache_path(self, material_seed: int) -> Path | None:
+        if self.cache_dir is None:
+            return None
+        families = "all" if self.families is None else "-".join(self.families)
+        return self.cache_dir / f"procedural_{material_seed}_{self.size}_{families}.npz"
+
+    def _load_cached(self, material_seed: int) -> torch.Tensor | None:
+        path = self._cache_path(material_seed)
+        if path is None or not path.is_file():
+            return None
+        try:
+            with np.load(path) as data:
+                return torch.from_numpy(data["svbrdf"].astype(np.float32))
+        except (OSError, KeyError, ValueError):
+            return None  # a damaged cache file is simply remade
+
+    def _store_cached(self, material_seed: int, maps: torch.Tensor) -> None:
+        path = self._cache_path(material_seed)
+        if path is None:
+            return
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.npz")
+        np.savez(tmp, svbrdf=maps.numpy().astype(np.float16))
+        os.replace(tmp, path)
+
+    def __iter__(self) -> Iterator[dict]:
+        info = get_worker_info()
+        worker, workers = (0, 1) if info is None else (info.id, info.num_workers)
+        shard = self.rank * workers + worker
+        shards = self.world_size * workers
+        base = self.seed if self.seed is not None else int(torch.randint(0, 2**31, (1,)))
+        generator = _item_generator(base, 1_000_003, shard, shards)
+        j = shard
+        while True:
+            offset = j if self.pool_size is None else j % self.pool_size
+            material_seed = base + offset
+            svbrdf, _ = augment(
+                self.material(material_seed),
+                crop_size=self.crop_size,
+                generator=generator,
+                scale_range=self.scale_range,
+                flips=self.flips,
+                rotations=self.rotations,
+            )
+            item = {"svbrdf": svbrdf, "name": f"procedural_{material_seed}"}
+            if self.image == "render":
+                with torch.no_grad():
+                    item["image"] = render_inputs(svbrdf[None], generator=generator,
+                                                  natural_fraction=self.natural_fraction,
+                                                  **self.render_options)[0]
+            yield item
+            j += shards
+
+
+def list_images(folder: str | Path, *, recursive: bool = True) -> list[Path]:
+    """Image files in ``folder`` (and its sub-folders), sorted; a single file is returned as is."""
+    folder = Path(folder)
+    if folder.is_file():
+        return [folder]
+    if not folder.is_dir():
+        raise DatasetError(f"{folder}: no such folder")
+    pattern = "**/*" if recursive else "*"
+    return sorted(p for p in folder.glob(pattern)
+                  if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS and not p.name.startswith("."))
+
+
+class RealPhotoDataset(Dataset):
+    """Real photos without ground truth (the unlabeled adversarial stream), every image in a folder.
+
+    Each photo is read once (:func:`io.read_image`: EXIF orientation, colour space to sRGB),
+    sRGB-encoded, resized so that its shorter side is ``resize_to`` (default: ``crop_size``,
+    i.e. the whole photo at the training scale) and kept in memory; items are random square
+    crops of ``crop_size`` with random flips and quarter turns.
+
+    Args:
+        folders: folder(s) or file(s); folders are searched recursively.
+        crop_size: side S of the items.
+        resize_to: shorter side after loading (None = ``crop_size``).
+        seed: as :class:`MaterialDataset`.
+        samples_per_epoch: ``len()`` (default: the number of photos).
+        on_skip: called with a message per unreadable file (default ``warnings.warn``).
+
+    Attributes:
+        skipped: messages about files left out.
+    """
+
+    def __init__(
+        self,
+        folders: str | Path | Iterable[str | Path],
+        *,
+        crop_size: int = 256,
+        resize_to: int | None = None,
+        flips: bool = True,
+        rotations: bool = True,
+        seed: int | None = None,
+        samples_per_epoch: int | None = None,
+        on_skip: Callable[[str], None] | None = None,
+    ) -> None:
+        from .. import io as sio
+        from ..colorspace import linear_to_srgb
+
+        if isinstance(folders, (str, Path)):
+            folders = [folders]
+        report = on_skip or (lambda message: warnings.warn(message, stacklevel=3))
+        resize_to = crop_size if resize_to is None else resize_to
+        if resize_to < crop_size:
+            raise ValueError(f"resize_to {resize_to} is smaller than crop_size {crop_size}")
+        self.skipped: list[str] = []
+        self.names: list[str] = []
+        self.images: list[torch.Tensor] = []
+        files: list[Path] = []
+        for folder in folders:
+            try:
+                files += list_images(folder)
+            except DatasetError as exc:
+                self.skipped.append(str(exc))
+                report(f"skipped {exc}")
+        for path in files:
+            try:
+                linear = sio.read_image(path)
+            except SurfaceNetError as exc:
+                self.skipped.append(str(exc))
+                report(f"skipped {exc}")
+                continue
+            srgb = torch.from_numpy(np.clip(linear_to_srgb(np.asarray(linear, dtype=np.float32)), 0.0, 1.0))
+            srgb = srgb.permute(2, 0, 1).float()
+            h, w = srgb.shape[-2:]
+            scale = resize_to / min(h, w)
+            size = (max(crop_size, round(h * scale)), max(crop_size, round(w * scale)))
+            if size != (h, w):
+                srgb = F.interpolate(srgb[None], size=size, mode="bilinear", align_corners=False,
+                                     antialias=scale < 1)[0].clamp(0.0, 1.0)
+            self.images.append(srgb.to(torch.float16))
+            self.names.append(path.stem)
+        if not self.images:
+            where = ", ".join(str(f) for f in folders)
+            raise DatasetError(f"{where}: no readable photo" + (f" ({len(self.skipped)} skipped)" if self.skipped else ""))
+        self.crop_size = crop_size
+        self.flips = flips
+        self.rotations = rotations
+        self.seed = seed
+        self.samples_per_epoch = samples_per_epoch
+
+    def __len__(self) -> int:
+        return self.samples_per_epoch if self.samples_per_epoch is not None else len(self.images)
+
+    def __getitem__(self, index: int) -> dict:
+        if not 0 <= index < len(self):
+            raise IndexError(index)
+        k = index % len(self.images)
+        generator = _item_generator(self.seed, index)
+        image = self.images[k]
+        h, w = image.shape[-2:]
+        top = int(torch.randint(0, h - self.crop_size + 1, (1,), generator=generator))
+        left = int(torch.randint(0, w - self.crop_size + 1, (1,), generator=generator))
+        crop = image[:, top : top + self.crop_size, left : left + self.crop_size].float()
+        geometry = random_geometry(generator, flips=self.flips, rotations=self.rotations)
+        return {"image": apply_geometry(crop, geometry, svbrdf=False), "name": self.names[k]}

@@ -1,0 +1,135 @@
+"""The paper's metrics, MS-SSIM and the trivial baseline."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from surfacenet_cli.conventions import CHANNEL_SLICES, MAP_NAMES  # noqa: E402
+from surfacenet_cli.training import metrics, render  # noqa: E402
+
+D, N, R, S = (CHANNEL_SLICES[m] for m in MAP_NAMES)
+
+
+def material(batch: int = 2, size: int = 32, seed: int = 0) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    n = torch.cat([torch.rand(batch, 2, size, size, generator=g) - 0.5, torch.ones(batch, 1, size, size)], 1)
+    return torch.cat([
+        torch.rand(batch, 3, size, size, generator=g) * 0.6 + 0.2,
+        n / n.norm(dim=1, keepdim=True),
+        torch.rand(batch, 1, size, size, generator=g) * 0.6 + 0.2,
+        torch.rand(batch, 3, size, size, generator=g) * 0.1 + 0.02,
+    ], 1)
+
+
+def test_identical_maps_score_zero_rmse_and_unit_msssim():
+    x = material(size=64)
+    out = metrics.svbrdf_metrics(x, x.clone())
+    assert set(out) == set(metrics.METRIC_NAMES)
+    for name in (*MAP_NAMES, "rendering"):
+        assert out[name].shape == (2,)
+        torch.testing.assert_close(out[name], torch.zeros(2))
+    for name in MAP_NAMES:
+        torch.testing.assert_close(out[f"msssim_{name}"], torch.ones(2), atol=1e-5, rtol=0)
+
+
+def test_known_offsets_give_known_rmse():
+    target = material()
+    pred = target.clone()
+    pred[:, D] += 0.1                      # every diffuse channel off by 0.1
+    pred[:, R] -= 0.15                     # roughness off by 0.15
+    pred[:, S.start] += 0.06               # only the red specular channel off by 0.06
+    theta = 0.3                            # target normal tilted by theta about y, prediction flat
+    target[:, N] = torch.tensor([math.sin(theta), 0.0, math.cos(theta)]).view(1, 3, 1, 1)
+    pred[:, N] = torch.tensor([0.0, 0.0, 1.0]).view(1, 3, 1, 1)
+    out = metrics.map_rmse(pred, target)
+    torch.testing.assert_close(out["diffuse"], torch.full((2,), 0.1), atol=1e-6, rtol=0)
+    torch.testing.assert_close(out["roughness"], torch.full((2,), 0.15), atol=1e-6, rtol=0)
+    torch.testing.assert_close(out["specular"], torch.full((2,), 0.06 / math.sqrt(3)), atol=1e-6, rtol=0)
+    # In the (n + 1) / 2 encoding: x differs by sin/2, z by (1 - cos)/2, y not at all.
+    expected_n = math.sqrt(((math.sin(theta) / 2) ** 2 + ((1 - math.cos(theta)) / 2) ** 2) / 3)
+    torch.testing.assert_close(out["normal"], torch.full((2,), expected_n), atol=1e-6, rtol=0)
+
+
+def test_rmse_is_per_item_and_measured_in_clipped_encoding():
+    target = material(batch=2)
+    pred = target.clone()
+    pred[1, D] = target[1, D] + 0.05
+    pred[0, R] = 5.0  # out of range: the stored encoding clips it to 1
+    out = metrics.map_rmse(pred, target)
+    torch.testing.assert_close(out["diffuse"], torch.tensor([0.0, 0.05]), atol=1e-6, rtol=0)
+    expected = torch.sqrt(((1.0 - target[0, R]) ** 2).mean())
+    torch.testing.assert_close(out["roughness"][0], expected, atol=1e-6, rtol=0)
+
+
+def test_rendering_rmse_matches_a_scene_by_scene_reference():
+    target, pred = material(seed=1), material(seed=2)
+    scenes = render.paper_eval_scenes()
+    assert scenes.batch_size == 5
+    diffs = []
+    for i in range(5):
+        one = scenes.select([i])
+        for b in range(2):
+            rp = render.render(pred[b : b + 1], one).double().clamp(0, 1).numpy()
+            rt = render.render(target[b : b + 1], one).double().clamp(0, 1).numpy()
+            enc = lambda x: np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055)  # noqa: E731
+            diffs.append((b, (enc(rp) - enc(rt)) ** 2))
+    expected = [math.sqrt(np.mean([d for bb, d in diffs if bb == b])) for b in range(2)]
+    got = metrics.rendering_rmse(pred, target)
+    np.testing.assert_allclose(got.numpy(), expected, rtol=1e-4)
+    assert float(got.min()) > 0
+    renders = metrics.eval_renders(target)
+    assert renders.shape == (2, 5, 3, 32, 32) and 0 <= float(renders.min()) <= float(renders.max()) <= 1
+
+
+def test_msssim_window_shrinks_for_small_images():
+    assert metrics.msssim_window(256) == 11
+    assert metrics.msssim_window(161) == 11
+    assert metrics.msssim_window(160) == 9
+    assert metrics.msssim_window(64) == 3
+    assert metrics.msssim_window(32) is None
+    x = material(size=64)
+    y = x.clone()
+    y[:, D] = (y[:, D] + 0.2 * torch.rand_like(y[:, D])).clamp(0, 1)
+    values = metrics.map_msssim(y, x)
+    assert 0 < float(values["diffuse"].max()) < 1
+    torch.testing.assert_close(values["roughness"], torch.ones(2), atol=1e-5, rtol=0)
+    tiny = material(size=32)
+    assert torch.isnan(metrics.map_msssim(tiny, tiny)["diffuse"]).all()
+
+
+def test_msssim_drops_with_noise():
+    x = material(batch=1, size=64)
+    scores = []
+    for amount in (0.02, 0.1, 0.3):
+        y = x.clone()
+        y[:, D] = (y[:, D] + amount * torch.randn_like(y[:, D], generator=None)).clamp(0, 1)
+        scores.append(float(metrics.map_msssim(y, x)["diffuse"][0]))
+    assert scores[0] > scores[1] > scores[2]
+
+
+def test_trivial_baseline_is_its_definition():
+    photo = torch.rand(2, 3, 8, 12, generator=torch.Generator().manual_seed(0))
+    photo[0, 0, 0, 0] = 1.3  # out of range: clipped before linearising
+    base = metrics.trivial_baseline(photo)
+    assert base.shape == (2, 10, 8, 12) and base.dtype == torch.float32
+    p = np.clip(photo.double().numpy(), 0, 1)
+    linear = np.where(p <= 0.04045, p / 12.92, ((p + 0.055) / 1.055) ** 2.4)
+    np.testing.assert_allclose(base[:, D].numpy(), linear, rtol=1e-5, atol=1e-7)
+    np.testing.assert_array_equal(base[:, N].numpy(), np.broadcast_to(np.array([0, 0, 1.0]).reshape(1, 3, 1, 1),
+                                                                      (2, 3, 8, 12)))
+    np.testing.assert_allclose(base[:, R].numpy(), 0.5)
+    np.testing.assert_allclose(base[:, S].numpy(), 0.04, rtol=1e-6)
+
+
+def test_shape_errors_are_clear():
+    with pytest.raises(ValueError, match="10"):
+        metrics.map_rmse(torch.zeros(1, 9, 4, 4), torch.zeros(1, 9, 4, 4))
+    with pytest.raises(ValueError, match="differ"):
+        metrics.map_rmse(torch.zeros(1, 10, 4, 4), torch.zeros(1, 10, 4, 5))
+    with pytest.raises(ValueError, match="photo"):
+        metrics.trivial_baseline(torch.zeros(1, 4, 4, 4))
