@@ -320,6 +320,10 @@ def _check_writable(folder: Path, source: str) -> None:
 def _write_all(maps: Mapping[str, np.ndarray], targets: Mapping[str, Path], options: CaptureOptions,
                metadata: Mapping[str, Any]) -> None:
     """Write every map to a hidden temporary file, then rename them all; on failure remove the temps."""
+    for target in targets.values():
+        # Checked before anything is written: a rename onto a folder would fail half-way.
+        if target.is_dir():
+            raise ImageWriteError(f"{target}: a folder of that name exists")
     token = secrets.token_hex(4)
     temps: dict[str, Path] = {}
     try:
