@@ -34,6 +34,7 @@ __all__ = [
     "linear_to_srgb",
     "get_colourspace",
     "to_linear_srgb",
+    "codes_to_linear_srgb",
     "colourspace_from_name",
     "colourspace_from_icc",
 ]
@@ -212,6 +213,59 @@ def to_linear_srgb(rgb: np.ndarray, source: str) -> np.ndarray:
             apply_cctf_decoding=True, apply_cctf_encoding=False,
         )
     return out.reshape(a.shape)
+
+
+def _decoding_lut(cs: SourceColourspace, max_code: int) -> np.ndarray:
+    """float32 table: integer code -> linear value in the source's own primaries (float64 math)."""
+    x = np.arange(max_code + 1, dtype=np.float64) / max_code
+    if cs.colour_name is None:
+        return cs.decode(x).astype(np.float32)
+    return np.asarray(_colour().RGB_COLOURSPACES[cs.colour_name].cctf_decoding(x), dtype=np.float32)
+
+
+_LUTS: dict[tuple[str, int], np.ndarray] = {}
+
+
+def codes_to_linear_srgb(codes: np.ndarray, source: str) -> np.ndarray:
+    """Decode integer codes (uint8 or uint16) encoded in ``source`` to linear sRGB.
+
+    The same result as ``to_linear_srgb(codes / max_code, source)`` (to float32 rounding), but
+    through a lookup table of the transfer function, then the 3x3 primaries matrix of
+    colour-science for colour spaces other than sRGB: a 2048^2 photo decodes in tens of
+    milliseconds and needs no temporary larger than the output.
+
+    Args:
+        codes: ``(..., 3)`` uint8 or uint16 array (any strides).
+        source: a name or alias of :data:`SOURCE_COLOURSPACES`.
+
+    Returns:
+        ``(..., 3)`` float32, C-contiguous, linear sRGB.
+    """
+    cs = get_colourspace(source)
+    codes = np.asarray(codes)
+    if codes.dtype not in (np.uint8, np.uint16):
+        raise ValueError(f"expected uint8 or uint16 codes, got {codes.dtype}")
+    if codes.shape[-1:] != (3,):
+        raise ValueError(f"expected (..., 3) RGB codes, got shape {codes.shape}")
+    max_code = int(np.iinfo(codes.dtype).max)
+    key = (cs.name, max_code)
+    if key not in _LUTS:
+        _LUTS[key] = _decoding_lut(cs, max_code)
+    out = _LUTS[key][codes]  # fancy indexing: a new C-contiguous array whatever the strides of codes
+    if cs.colour_name is not None:
+        matrix = _to_srgb_matrix(cs.colour_name).T.astype(np.float32)
+        flat = out.reshape(-1, 3)
+        for start in range(0, flat.shape[0], _CHUNK_PIXELS):
+            flat[start:start + _CHUNK_PIXELS] = flat[start:start + _CHUNK_PIXELS] @ matrix
+    return out
+
+
+@cache
+def _to_srgb_matrix(colour_name: str) -> np.ndarray:
+    """3x3 matrix: linear RGB in ``colour_name`` -> linear sRGB (Bradford adaptation)."""
+    colour = _colour()
+    return np.asarray(colour.matrix_RGB_to_RGB(colour.RGB_COLOURSPACES[colour_name],
+                                               colour.RGB_COLOURSPACES["sRGB"], "Bradford"))
 
 
 # --- ICC profiles ---------------------------------------------------------------------------------

@@ -48,11 +48,11 @@ import OpenImageIO as oiio
 
 from . import __version__
 from .colorspace import (
+    codes_to_linear_srgb,
     colourspace_from_icc,
     colourspace_from_name,
     linear_to_srgb,
     srgb_to_linear,
-    to_linear_srgb,
 )
 from .conventions import DEFAULT_NORMAL_CONVENTION, NORMAL_CONVENTIONS, map_spec
 from .errors import ImageReadError, ImageWriteError, InputError
@@ -236,13 +236,18 @@ def _open(path: str) -> oiio.ImageInput:
     return inp
 
 
-def _read_channels(inp: oiio.ImageInput, path: str, chbegin: int, chend: int) -> np.ndarray:
-    """Decode channels [chbegin, chend) of subimage 0 as float32 (integers normalised to [0, 1])."""
-    data = inp.read_image(0, 0, chbegin, chend, "float")
+def _read_channels(inp: oiio.ImageInput, path: str, chbegin: int, chend: int,
+                   pixel_type: str = "float") -> np.ndarray:
+    """Decode channels [chbegin, chend) of subimage 0 as (H, W, C) ``pixel_type``.
+
+    ``float``: integer files normalised to [0, 1]; ``uint8`` / ``uint16``: integer codes (OIIO
+    rescales other bit depths to the requested one).
+    """
+    data = inp.read_image(0, 0, chbegin, chend, pixel_type)
     # OIIO hands back what it decoded of a truncated JPEG and only flags the error.
     if data is None or inp.has_error:
         raise ImageReadError(f"{path}: corrupt or truncated image ({_one_line(inp.geterror())})")
-    data = np.asarray(data, dtype=np.float32)
+    data = np.asarray(data)
     if data.ndim == 2:
         data = data[:, :, None]
     return data
@@ -325,20 +330,24 @@ def read_image(path: str | os.PathLike, *, max_pixels: int | None = None) -> np.
             raise ImageReadError(f"{p}: {w}x{h} pixels is too small; the minimum side is {MIN_SIDE} px")
         channels = _colour_channels(spec)
         lo, hi = min(channels), max(channels) + 1
-        data = _read_channels(inp, p, lo, hi)
         is_float = spec.format.basetype in _FLOAT_TYPES
+        # Integer files stay integer codes until a lookup table decodes them (exact and fast).
+        pixel_type = "float" if is_float else ("uint8" if spec.format.basetype == oiio.BASETYPE.UINT8 else "uint16")
+        data = _read_channels(inp, p, lo, hi, pixel_type)
         source = "linear sRGB" if is_float else _source_colourspace(spec)
         orientation = spec.get_int_attribute("Orientation", 1)
     finally:
         inp.close()
 
-    rgb = data[:, :, [c - lo for c in channels]]
-    if is_float:
-        bad = int(np.count_nonzero(~np.isfinite(rgb)))
-        if bad:
-            raise ImageReadError(f"{p}: contains {bad} NaN or infinite values")
-    rgb = to_linear_srgb(rgb, source)
-    return np.ascontiguousarray(_orient(rgb, orientation), dtype=np.float32)
+    picked = [c - lo for c in channels]
+    rgb = data if picked == list(range(data.shape[2])) else data[:, :, picked]
+    rgb = _orient(rgb, orientation)
+    if not is_float:
+        return codes_to_linear_srgb(rgb, source)
+    bad = int(np.count_nonzero(~np.isfinite(rgb)))
+    if bad:
+        raise ImageReadError(f"{p}: contains {bad} NaN or infinite values")
+    return np.ascontiguousarray(rgb, dtype=np.float32)
 
 
 def read_pixels(path: str | os.PathLike) -> np.ndarray:
@@ -353,7 +362,7 @@ def read_pixels(path: str | os.PathLike) -> np.ndarray:
     p = os.fspath(path)
     inp = _open(p)
     try:
-        return _read_channels(inp, p, 0, inp.spec().nchannels)
+        return _read_channels(inp, p, 0, inp.spec().nchannels).astype(np.float32, copy=False)
     finally:
         inp.close()
 
@@ -649,7 +658,7 @@ def read_map(path: str | os.PathLike, map_name: str, *,
     inp = _open(p)
     try:
         spec = inp.spec()
-        stored = _read_channels(inp, p, 0, min(spec.nchannels, max(spec_map.channels, 1)))
+        stored = _read_channels(inp, p, 0, min(spec.nchannels, spec_map.channels))
         meta = _metadata_from_spec(spec)
         is_float = spec.format.basetype in _FLOAT_TYPES
     finally:

@@ -11,6 +11,7 @@ from image_files import ADOBE_RGB_COLORANTS, DISPLAY_P3_COLORANTS, SRGB_COLORANT
 from surfacenet_cli import colorspace
 from surfacenet_cli.colorspace import (
     SOURCE_COLOURSPACES,
+    codes_to_linear_srgb,
     colourspace_from_icc,
     colourspace_from_name,
     get_colourspace,
@@ -162,3 +163,22 @@ def test_icc_malformed_gives_none(garbage):
     assert colourspace_from_icc(garbage) in (None, "Display P3")
     if len(garbage) < 132:
         assert colourspace_from_icc(garbage) is None
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
+@pytest.mark.parametrize("name", ["sRGB", "linear sRGB", "Display P3", "Adobe RGB (1998)", "ProPhoto RGB"])
+def test_integer_codes_decode_like_float_values(dtype, name):
+    codes = np.random.default_rng(7).integers(0, np.iinfo(dtype).max + 1, (6, 9, 3)).astype(dtype)
+    codes[0, 0] = [0, np.iinfo(dtype).max, 1]
+    values = codes / np.iinfo(dtype).max
+    cs = SOURCE_COLOURSPACES[name]
+    if cs.colour_name is None:
+        expected = to_linear_srgb(values, name)
+    else:
+        expected = colour.RGB_to_RGB(values, cs.colour_name, "sRGB", apply_cctf_decoding=True,
+                                     chromatic_adaptation_transform="Bradford")
+    got = codes_to_linear_srgb(codes[:, ::-1], name)[:, ::-1]  # strided input too
+    assert got.dtype == np.float32
+    np.testing.assert_allclose(got, expected, atol=2e-6)
+    with pytest.raises(ValueError):
+        codes_to_linear_srgb(codes.astype(np.int32), name)
