@@ -39,7 +39,10 @@ import json
 import os
 import re
 import secrets
-from collections.abc import Mapping
+import sys
+import threading
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
@@ -213,6 +216,35 @@ def _check_file(path: str) -> None:
         raise ImageReadError(f"{path}: empty file (0 bytes)")
 
 
+_STDERR_LOCK = threading.Lock()
+
+
+@contextmanager
+def _native_stderr_silenced() -> Iterator[None]:
+    """Send file descriptor 2 to /dev/null while a codec runs.
+
+    libpng prints "libpng error: ..." on the process's stderr before OIIO reports the same
+    problem through ``geterror()``; that would be a second, raw line next to the one-line
+    message the user gets. Python-level writes of other threads meanwhile are lost too, so this
+    covers only the decoding calls themselves.
+    """
+    with _STDERR_LOCK:
+        try:
+            sys.stderr.flush()
+            saved = os.dup(2)
+        except (OSError, ValueError, AttributeError):
+            yield
+            return
+        try:
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, 2)
+            os.close(devnull)
+            yield
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+
+
 def _open(path: str) -> oiio.ImageInput:
     _check_file(path)
     oiio.geterror()  # drop any stale global error so the message below is about this file
@@ -220,7 +252,8 @@ def _open(path: str) -> oiio.ImageInput:
     # by alpha, which would darken the photo where alpha < 1 once alpha is dropped.
     config = oiio.ImageSpec()
     config.attribute("oiio:UnassociatedAlpha", 1)
-    inp = oiio.ImageInput.open(path, config)
+    with _native_stderr_silenced():
+        inp = oiio.ImageInput.open(path, config)
     if inp is None:
         reason = oiio.geterror()
         claimed = _OIIO_SIZE_LIMIT.search(reason)
@@ -229,7 +262,7 @@ def _open(path: str) -> oiio.ImageInput:
             raise ImageReadError(f"{path}: {w}x{h} pixels is over the limit of {max_pixels_limit()} pixels")
         if "could not find a format reader" in reason:
             ext = os.path.splitext(path)[1] or "(no extension)"
-            raise ImageReadError(f"{path}: unsupported image format {ext}")
+            raise ImageReadError(f"{path}: unsupported image format {ext}; convert it to JPEG, PNG, TIFF or EXR")
         if not os.access(path, os.R_OK):
             raise ImageReadError(f"{path}: permission denied")
         raise ImageReadError(f"{path}: not a readable image ({_one_line(reason)})")
@@ -243,7 +276,8 @@ def _read_channels(inp: oiio.ImageInput, path: str, chbegin: int, chend: int,
     ``float``: integer files normalised to [0, 1]; ``uint8`` / ``uint16``: integer codes (OIIO
     rescales other bit depths to the requested one).
     """
-    data = inp.read_image(0, 0, chbegin, chend, pixel_type)
+    with _native_stderr_silenced():
+        data = inp.read_image(0, 0, chbegin, chend, pixel_type)
     # OIIO hands back what it decoded of a truncated JPEG and only flags the error.
     if data is None or inp.has_error:
         raise ImageReadError(f"{path}: corrupt or truncated image ({_one_line(inp.geterror())})")

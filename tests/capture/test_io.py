@@ -506,8 +506,12 @@ def _png_claiming(tmp_path, width, height):
 
 
 def _bad_files(tmp_path):
-    jpeg = open(write_oiio(tmp_path / "whole.jpg", random_codes((64, 64, 3))), "rb").read()
-    (tmp_path / "truncated.jpg").write_bytes(jpeg[: len(jpeg) // 2])
+    for ext in ("jpg", "png", "tif", "exr", "hdr"):
+        whole = open(write_oiio(tmp_path / f"whole.{ext}", random_codes((64, 64, 3))), "rb").read()
+        (tmp_path / f"truncated.{ext}").write_bytes(whole[: len(whole) * 2 // 3])
+    png = bytearray(open(tmp_path / "whole.png", "rb").read())
+    png[len(png) // 2] ^= 0xFF  # one flipped byte: the chunk CRC no longer matches
+    (tmp_path / "flipped.png").write_bytes(bytes(png))
     (tmp_path / "empty.png").write_bytes(b"")
     (tmp_path / "text.png").write_text("this is not a picture\n" * 20)
     (tmp_path / "notes.xyz").write_text("hello\n")
@@ -524,6 +528,11 @@ def _bad_files(tmp_path):
         "missing.jpg": "no such file",
         "empty.png": "empty file",
         "truncated.jpg": "truncated",
+        "truncated.png": "truncated",
+        "truncated.tif": "truncated",
+        "truncated.exr": "truncated",
+        "truncated.hdr": "truncated",
+        "flipped.png": "corrupt",
         "text.png": "not a readable image",
         "notes.xyz": "unsupported image format .xyz",
         "folder.png": "folder",
@@ -534,7 +543,7 @@ def _bad_files(tmp_path):
     }
 
 
-def test_bad_files_raise_one_line_errors_naming_the_file(tmp_path):
+def test_bad_files_raise_one_line_errors_naming_the_file(tmp_path, capfd):
     for name, reason in _bad_files(tmp_path).items():
         path = str(tmp_path / name)
         with pytest.raises(ImageReadError) as err:
@@ -542,6 +551,16 @@ def test_bad_files_raise_one_line_errors_naming_the_file(tmp_path):
         message = str(err.value)
         assert path in message and reason in message, message
         assert "\n" not in message
+    # Codecs print nothing of their own (libpng would write "libpng error: ..." on fd 2).
+    assert capfd.readouterr().err == ""
+
+
+def test_stderr_works_after_a_silenced_decode(tmp_path, capfd):
+    (tmp_path / "text.png").write_text("no")
+    with pytest.raises(ImageReadError):
+        sio.read_image(tmp_path / "text.png")
+    os.write(2, b"still here\n")
+    assert capfd.readouterr().err == "still here\n"
 
 
 def test_minimum_side_is_accepted(tmp_path):
@@ -552,6 +571,27 @@ def test_pixel_limit_checked_on_header_before_decoding(tmp_path):
     bomb = _png_claiming(tmp_path, 200_000, 200_000)  # 4e10 pixels claimed, 1 KB of data
     with pytest.raises(ImageReadError, match=r"bomb\.png: 200000x200000 pixels is over the limit"):
         sio.read_image(bomb)
+
+
+@pytest.mark.parametrize("side", [20_000, 60_000])
+def test_implausible_headers_are_refused_without_decoding(tmp_path, side):
+    # OIIO 3 refuses headers claiming far more data than the file holds; surfacenet's own limit
+    # (below) covers plausible files.
+    with pytest.raises(ImageReadError, match=r"bomb\.png: .*(claims|over the limit)"):
+        sio.read_image(_png_claiming(tmp_path, side, side))
+
+
+def test_pixel_limit_is_checked_before_decoding(tmp_path, monkeypatch):
+    path = write_oiio(tmp_path / "p.png", random_codes((40, 40, 3)))
+
+    def no_decoding(*args, **kwargs):
+        raise AssertionError("pixels decoded before the size check")
+
+    monkeypatch.setattr(sio, "_read_channels", no_decoding)
+    with pytest.raises(ImageReadError, match=r"p\.png: 40x40 pixels is over the limit of 1000 pixels"):
+        sio.read_image(path, max_pixels=1000)
+    with pytest.raises(ImageReadError, match="too small"):
+        sio.read_image(write_oiio(tmp_path / "s.png", random_codes((15, 15, 3))))
 
 
 def test_pixel_limit_argument_and_environment(tmp_path, monkeypatch):
