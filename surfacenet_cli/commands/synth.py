@@ -24,7 +24,7 @@ __all__ = ["synth"]
 @click.option("--family", "families", type=click.Choice(family_names()), multiple=True,
               help="Restrict to these families (repeatable; cycled in order). Default: all, with mixing.")
 @click.option("--mix-probability", type=click.FloatRange(0.0, 1.0), default=None,
-              help="Chance of mixing a second family in (default 0.3 without --family, 0 with it).")
+              help="Chance of mixing a second family in (default 0.25 without --family, 0 with it).")
 @click.option("--sheet-rows", type=click.IntRange(min=0), default=24, show_default=True,
               help="Materials shown in contact_sheet.png (0 = no sheet; the sheet's renders need torch).")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar.")

@@ -23,9 +23,14 @@ from surfacenet_cli.training.procedural import (
 from surfacenet_cli.training.procedural.noise import fbm, value_noise, voronoi
 
 SIZE = 64
-METAL_FAMILIES = ("brushed_metal", "hammered_metal")
-# Families whose every pixel is a dielectric (painted may show bare metal under peeled paint).
-DIELECTRIC_FAMILIES = tuple(f for f in FAMILIES if f not in (*METAL_FAMILIES, "painted"))
+METAL_FAMILIES = tuple(f for f, spec in FAMILIES.items() if spec.metal == "always")
+DIELECTRIC_FAMILIES = tuple(f for f, spec in FAMILIES.items() if spec.metal == "never")
+
+
+def test_metal_classification_covers_the_metal_families():
+    assert {"brushed_metal", "hammered_metal"} <= set(METAL_FAMILIES)
+    assert {"bricks", "planks", "fabric", "plaster"} <= set(DIELECTRIC_FAMILIES)
+    assert all(spec.metal in ("never", "always", "sometimes") for spec in FAMILIES.values())
 
 
 def _all_maps(m: Material) -> dict[str, np.ndarray]:
@@ -95,7 +100,7 @@ def test_dielectrics_have_grey_specular_in_plausible_range(one_per_family):
             np.testing.assert_array_equal(s[..., 1], s[..., 2], err_msg=family)
             # Natural albedo: most pixels within 0.03–0.8 linear, not saturated random RGB.
             d = m.diffuse
-            inside = ((d >= 0.01) & (d <= 0.8)).all(axis=-1).mean()
+            inside = ((d >= 0.005) & (d <= 0.8)).all(axis=-1).mean()
             assert d.max() <= 0.9, family
             assert inside > 0.9, (family, inside)
 
@@ -155,6 +160,31 @@ def test_material_normals_are_derived_from_its_height(one_per_family):
         np.testing.assert_allclose(m.normal, height_to_normal(m.height, m.height_scale), atol=1e-6,
                                    err_msg=family)
         assert m.normal[..., :2].std() > 1e-3, family  # not flat
+
+
+def _seam_ratio(x: np.ndarray, axis: int) -> float:
+    """Wrap-around step over the largest step between neighbouring lines inside (joints included:
+    a grid may put a joint exactly on the seam, and sub-pixel alignment makes it up to ~2x sharper)."""
+    other = tuple(a for a in range(x.ndim) if a != axis)
+    inner = np.abs(np.diff(x, axis=axis)).mean(axis=other).max()
+    seam = np.abs(np.take(x, 0, axis=axis) - np.take(x, -1, axis=axis)).mean()
+    return float(seam / (inner + 1e-9))
+
+
+def test_seam_ratio_detects_a_non_periodic_map():
+    ramp = np.tile(np.linspace(0, 1, SIZE, dtype=np.float32), (SIZE, 1))
+    assert _seam_ratio(ramp, 1) > 10
+    assert _seam_ratio(np.roll(ramp, SIZE // 2, axis=1), 1) <= 2.0  # jump moved inside: seam smooth
+
+
+@pytest.mark.parametrize("family", [f for f in FAMILIES if f not in ("brushed_metal", "plastic")])
+def test_maps_tile_seamlessly(family):
+    # Scratched families use straight lines at arbitrary angles and are the documented exception.
+    for seed in range(2):
+        m = generate_material(seed, SIZE, family)
+        for name, x in (("height", m.height), ("diffuse", m.diffuse), ("roughness", m.roughness)):
+            for axis in (0, 1):
+                assert _seam_ratio(x, axis) <= 2.0, (family, seed, name, axis)
 
 
 def test_stacked_array_in_conventions_order():

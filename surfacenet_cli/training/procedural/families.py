@@ -24,7 +24,7 @@ import numpy as np
 from .noise import blur, fbm, grid_uv, normalize01, ridged, smoothstep, value_noise, voronoi, warp
 from .palettes import pick_colour, pick_metal
 
-__all__ = ["Layer", "FamilyFn", "FAMILY_FUNCTIONS", "FAMILY_DESCRIPTIONS", "mix_layers"]
+__all__ = ["Layer", "FamilyFn", "FAMILY_FUNCTIONS", "FAMILY_DESCRIPTIONS", "FAMILY_METAL", "mix_layers"]
 
 _F32 = np.float32
 
@@ -110,9 +110,9 @@ def _scratches(rng: np.random.Generator, size: int, density: float, directions: 
         c, s = np.cos(theta), np.sin(theta)
         across = xs * c + ys * s + size * 0.75
         along = -xs * s + ys * c
-        strength = (rng.random(n_lines, dtype=_F32) < density) * rng.uniform(0.3, 1.0, n_lines).astype(_F32)
+        strength = (rng.random(n_lines, dtype=_F32) < density) * rng.uniform(0.15, 1.0, n_lines).astype(_F32)
         start = rng.uniform(-size, size, n_lines).astype(_F32)
-        length = rng.exponential(size * 0.4, n_lines).astype(_F32)
+        length = rng.exponential(size * 0.25, n_lines).astype(_F32)
         i = np.floor(across).astype(np.intp)
         f = across - i
         i = np.clip(i, 0, n_lines - 2)
@@ -149,10 +149,20 @@ def _brick_grid(rng: np.random.Generator, size: int, rows: int, cols: int, offse
     return (r * cols + c), np.minimum(ex, ey).astype(_F32), fu.astype(_F32), fv.astype(_F32)
 
 
+def _warp_field(rng: np.random.Generator, size: int, amplitude: float,
+                cells: float) -> tuple[np.ndarray, np.ndarray]:
+    """A smooth domain warp ``(du, dv)`` (texture units, each ``(H, W)``) of noise with ``cells``.
+
+    The amplitude is capped so that the warp's slope stays well below 1: a steeper warp folds
+    the domain over itself and breaks cells into slivers and islands.
+    """
+    amplitude = min(amplitude, 0.035 / cells)
+    return amplitude * fbm(rng, size, cells, 2), amplitude * fbm(rng, size, cells, 2)
+
+
 def _cracks(rng: np.random.Generator, size: int, cells: int, width: float) -> np.ndarray:
     """``(H, W)`` in [0, 1]: 1 inside a network of irregular cracks of about ``width`` (cell units)."""
-    du = 0.35 / cells * fbm(rng, size, 3, 4)
-    dv = 0.35 / cells * fbm(rng, size, 3, 4)
+    du, dv = _warp_field(rng, size, 0.35 / cells, 3)
     vor = voronoi(rng, size, cells, 0.9, du, dv)
     w = width * np.exp(0.5 * fbm(rng, size, 6, 3))
     return 1.0 - smoothstep(0.4 * w, w, vor.edge)
@@ -195,8 +205,9 @@ def bricks(rng: np.random.Generator, size: int) -> Layer:
     height = depth * _lerp(h_mortar, h_brick, brick)
 
     diffuse = _lerp(mortar_col, brick_col * (1 - 0.4 * pits)[..., None], brick)
-    rough = _lerp(rng.uniform(0.85, 1.0) + 0.03 * fbm(rng, size, 32, 2),
-                  rng.uniform(0.55, 0.85) + 0.06 * surf + 0.1 * pits, brick)
+    rough_brick = rng.uniform(0.5, 0.8)
+    rough_mortar = max(rough_brick + 0.12, rng.uniform(0.85, 1.0))  # sandy mortar is always rougher
+    rough = _lerp(rough_mortar + 0.03 * fbm(rng, size, 32, 2), rough_brick + 0.04 * surf + 0.1 * pits, brick)
     spec = _grey(_lerp(np.full((size, size), 0.03, _F32), np.full((size, size), _f0(rng), _F32), brick), size)
     return Layer(diffuse, spec, rough, height)
 
@@ -233,8 +244,8 @@ def tiles(rng: np.random.Generator, size: int) -> Layer:
 
 def planks(rng: np.random.Generator, size: int) -> Layer:
     """Wooden boards with growth rings, fibres, occasional knots, gaps and a varnished or raw finish."""
-    rows = int(rng.integers(2, 8))
-    cols = int(rng.integers(1, 4))
+    rows = int(rng.integers(2, 9))
+    cols = max(1, round(rows / rng.uniform(2.5, 8.0)))  # boards 2.5-8 times longer than wide
     offsets = rng.random(rows)
     ids, edge, fu, fv = _brick_grid(rng, size, rows, cols, offsets, 0.0)
     n = rows * cols
@@ -249,18 +260,23 @@ def planks(rng: np.random.Generator, size: int) -> Layer:
     ys, xs = np.mgrid[0:size, 0:size].astype(_F32) / size
     for _ in range(int(rng.integers(0, 3))):
         ky, kx, kr = rng.random(), rng.random(), rng.uniform(0.02, 0.06)
-        d2 = ((xs - kx) / 1.5) ** 2 + (ys - ky) ** 2
+        dx = (xs - kx + 0.5) % 1.0 - 0.5  # wrapped distances: knots tile too
+        dy = (ys - ky + 0.5) % 1.0 - 0.5
+        d2 = (dx / 1.5) ** 2 + dy**2
         coord = coord + rng.uniform(1.0, 3.0) * np.exp(-d2 / (kr * kr))
     g = coord - np.floor(coord)
     late = smoothstep(0.55, 0.95, g) * (1 - smoothstep(0.95, 1.0, g))
     fibres = value_noise(rng, size, (size // 2, 6)) + 0.5 * value_noise(rng, size, (size // 4, 3))
 
     light = pick_colour(rng, "wood", 0.1)
-    dark = light * rng.uniform(0.45, 0.7) * np.array([1.0, 0.9, 0.85], _F32)
-    per_board = np.exp(0.25 * (_per_cell(rng, ids, n) - 0.5))
-    wood = _lerp(np.broadcast_to(light, (size, size, 3)), np.broadcast_to(dark, (size, size, 3)),
-                 np.clip(late * rng.uniform(0.5, 1.0) + 0.4 * fibres, 0, 1))
-    wood = wood * per_board[..., None]
+    other = pick_colour(rng, "wood", 0.1)
+    dark = light * rng.uniform(0.35, 0.65) * np.array([1.0, 0.88, 0.8], _F32)
+    # Boards differ: a per-board blend towards a second wood tone and a brightness change.
+    board_mix = _per_cell(rng, ids, n) * rng.uniform(0.0, 0.6)
+    per_board = np.exp(rng.uniform(0.1, 0.45) * (_per_cell(rng, ids, n) - 0.5))
+    grain = np.clip(late * rng.uniform(0.6, 1.0) + 0.35 * fibres + 0.15 * bend / 1.5, 0, 1)
+    wood = _lerp(np.broadcast_to(light, (size, size, 3)), np.broadcast_to(dark, (size, size, 3)), grain)
+    wood = _lerp(wood, wood * (other / light), board_mix) * per_board[..., None]
     gap_col = light * 0.15
 
     varnished = rng.random() < 0.5
@@ -280,12 +296,11 @@ def planks(rng: np.random.Generator, size: int) -> Layer:
 def stones(rng: np.random.Generator, size: int) -> Layer:
     """Cobbles (domed) or flagstones (flat, tilted) from warped Voronoi cells, with sandy joints."""
     cells = int(rng.integers(3, 10))
-    du = 0.25 / cells * fbm(rng, size, 4, 3)
-    dv = 0.25 / cells * fbm(rng, size, 4, 3)
+    du, dv = _warp_field(rng, size, 0.25 / cells, 4)
     vor = voronoi(rng, size, cells, rng.uniform(0.7, 1.0), du, dv)
     n = cells * cells
-    gap = rng.uniform(0.03, 0.12)
-    edge = vor.edge + 0.03 * fbm(rng, size, 16, 3)
+    gap = rng.uniform(0.03, 0.1)
+    edge = vor.edge + 0.3 * gap * fbm(rng, size, 16, 3)  # irregular joints, never holes in stones
     stone = smoothstep(gap, gap + 0.03, edge)
     flag = rng.random() < 0.35
     if flag:
@@ -342,7 +357,7 @@ def brushed_metal(rng: np.random.Generator, size: int) -> Layer:
     streak += value_noise(rng, size, (size // 2, 2)) if brushed else 0
     if not brushed:
         streak *= 0.1
-    scratch = _scratches(rng, size, rng.uniform(0.01, 0.08), int(rng.integers(1, 4)), rng.uniform(0.05, 0.8))
+    scratch = _scratches(rng, size, rng.uniform(0.002, 0.04), int(rng.integers(1, 4)), rng.uniform(0.05, 0.8))
     depth = rng.uniform(0.0005, 0.002)
     height = depth * (0.3 * streak - scratch)
     base_r = rng.uniform(0.15, 0.45) if brushed else rng.uniform(0.05, 0.25)
@@ -408,7 +423,7 @@ def fabric(rng: np.random.Generator, size: int) -> Layer:
     col_warp = pick_colour(rng, "fabric", 0.15)
     col_weft = pick_colour(rng, "fabric", 0.15) if rng.random() < 0.4 else col_warp * rng.uniform(0.8, 1.1)
     col = np.where(warp_top[..., None], col_warp, col_weft)
-    shade = np.exp(0.25 * fib + 0.08 * slub) * (0.55 + 0.45 * height01)
+    shade = np.exp(0.25 * fib + 0.08 * slub) * (0.65 + 0.35 * height01)
     diffuse = (col * shade[..., None]).astype(_F32)
     depth = rng.uniform(0.6, 1.2) / threads * 0.5
     height = depth * (height01 + 0.05 * fib)
@@ -420,8 +435,7 @@ def fabric(rng: np.random.Generator, size: int) -> Layer:
 def leather(rng: np.random.Generator, size: int) -> Layer:
     """Leather or other cellular skin: small warped cells with creases, wrinkles and glossy tops."""
     cells = int(rng.integers(14, 44))
-    du = 0.3 / cells * fbm(rng, size, 8, 3)
-    dv = 0.3 / cells * fbm(rng, size, 8, 3)
+    du, dv = _warp_field(rng, size, 0.3 / cells, 8)
     vor = voronoi(rng, size, cells, 1.0, du, dv)
     w = rng.uniform(0.04, 0.15)
     cell_top = smoothstep(0.0, w, vor.edge)
@@ -441,8 +455,7 @@ def leather(rng: np.random.Generator, size: int) -> Layer:
 def cracked_ground(rng: np.random.Generator, size: int) -> Layer:
     """Dried mud or cracked earth: curled plates between deep dark cracks, finer secondary cracks."""
     cells = int(rng.integers(3, 9))
-    du = 0.35 / cells * fbm(rng, size, 3, 4)
-    dv = 0.35 / cells * fbm(rng, size, 3, 4)
+    du, dv = _warp_field(rng, size, 0.35 / cells, 3)
     vor = voronoi(rng, size, cells, 0.9, du, dv)
     width = rng.uniform(0.015, 0.05) * np.exp(0.4 * fbm(rng, size, 6, 3))
     crack = 1 - smoothstep(0.4 * width, width, vor.edge)
@@ -491,11 +504,10 @@ def terrazzo(rng: np.random.Generator, size: int) -> Layer:
     height = np.zeros((size, size), _F32)
     for cells, density in ((int(rng.integers(6, 16)), rng.uniform(0.3, 0.9)),
                            (int(rng.integers(24, 60)), rng.uniform(0.2, 0.7))):
-        du = 0.2 / cells * fbm(rng, size, 8, 2)
-        dv = 0.2 / cells * fbm(rng, size, 8, 2)
+        du, dv = _warp_field(rng, size, 0.2 / cells, 8)
         vor = voronoi(rng, size, cells, 1.0, du, dv)
         n = cells * cells
-        gap = rng.uniform(0.08, 0.3)
+        gap = rng.uniform(0.03, 0.15)
         chip = smoothstep(gap, gap + 0.03, vor.edge) * (_per_cell(rng, vor.cell, n) < density)
         chip_col = _palette_mix(rng, "chips", vor.cell, n, 0.15)
         diffuse = _lerp(diffuse, chip_col.astype(_F32), chip)
@@ -539,6 +551,127 @@ def painted(rng: np.random.Generator, size: int) -> Layer:
     return Layer(out.diffuse, out.specular, out.roughness, height)
 
 
+def _motif(rng: np.random.Generator, size: int) -> np.ndarray:
+    """``(H, W)`` periodic relief motif in [0, 1]: dots, tread-plate lenses, ribs, waffle grid,
+    wave ornaments or organic blobs (integer frequencies, so it tiles)."""
+    u, v = grid_uv(size)
+    kind = rng.choice(["dots", "lenses", "ribs", "waffle", "ornament", "blobs"])
+    k = int(rng.integers(3, 14))
+    fu = (u * k) % 1.0 - 0.5
+    fv = (v * k) % 1.0 - 0.5
+    if kind == "dots":
+        field = 1.0 - np.sqrt(fu**2 + fv**2) / rng.uniform(0.25, 0.48)
+    elif kind == "lenses":
+        # Tread plate: elongated lenses, alternate ones turned by 90 degrees.
+        flip = ((np.floor(u * k) + np.floor(v * k)) % 2).astype(bool)
+        a, b = np.where(flip, fu, fv), np.where(flip, fv, fu)
+        field = 1.0 - np.sqrt((a / rng.uniform(0.3, 0.45)) ** 2 + (b / rng.uniform(0.08, 0.15)) ** 2)
+    elif kind == "ribs":
+        field = np.broadcast_to(np.cos(2 * np.pi * k * u), (size, size)) * 0.5
+    elif kind == "waffle":
+        field = np.maximum(np.abs(fu), np.abs(fv)) * 2 - rng.uniform(0.5, 0.85)
+    elif kind == "ornament":
+        a, b, c = (int(x) for x in rng.integers(1, 6, size=3))
+        field = (np.cos(2 * np.pi * (a * u + b * v)) + np.cos(2 * np.pi * (b * u - a * v))
+                 + 0.6 * np.cos(2 * np.pi * c * (u + v)) * np.cos(2 * np.pi * c * (u - v))) / 2.6
+    else:
+        field = fbm(rng, size, rng.uniform(3, 8), 3) * 0.4
+    bevel = rng.uniform(0.03, 0.25)
+    return smoothstep(-bevel, bevel, np.asarray(field, _F32))
+
+
+def embossed(rng: np.random.Generator, size: int) -> Layer:
+    """Embossed or cast relief (dots, tread plate, ribs, grids, ornaments) in metal or plastic,
+    with dark, rough residue in the recesses."""
+    motif = _motif(rng, size)
+    depth = rng.uniform(0.004, 0.02)
+    height = depth * (motif + 0.02 * fbm(rng, size, 32, 3))
+    recess = 1.0 - motif
+    residue = recess * smoothstep(-1.0, 1.0, fbm(rng, size, 6, 3)) * rng.uniform(0.3, 1.0)
+    if rng.random() < 0.5:
+        _, f0 = pick_metal(rng, ("brass", "gold", "copper", "iron", "aluminium", "nickel", "chromium"))
+        rough = rng.uniform(0.12, 0.45) + 0.04 * fbm(rng, size, 24, 3)
+        base = Layer(np.broadcast_to(f0 * 0.01, (size, size, 3)).astype(_F32),
+                     np.broadcast_to(f0, (size, size, 3)).astype(_F32), rough, height)
+    else:
+        col = pick_colour(rng, "paint", 0.12)
+        raised = pick_colour(rng, "paint", 0.12) if rng.random() < 0.3 else col
+        diffuse = _lerp(np.broadcast_to(col, (size, size, 3)), np.broadcast_to(raised, (size, size, 3)), motif)
+        rough = rng.uniform(0.2, 0.6) + 0.04 * fbm(rng, size, 24, 3)
+        base = Layer(diffuse, _grey(_f0(rng, 0.04, 0.05), size), rough, height)
+    grime_col = pick_colour(rng, "leather", 0.2) * 0.4
+    grime = Layer(np.broadcast_to(grime_col, (size, size, 3)).astype(_F32), _grey(0.035, size),
+                  np.full((size, size), 0.85, _F32), height)
+    return mix_layers(base, grime, residue)
+
+
+def printed(rng: np.random.Generator, size: int) -> Layer:
+    """Printed paper, card or wrapping: stripes, dots, plaid or blobs in 2-4 inks on a fibrous
+    sheet, sometimes with raised metallic foil."""
+    u, v = grid_uv(size)
+    paper = pick_colour(rng, "paint", 0.1) if rng.random() < 0.5 else pick_colour(rng, "concrete", 0.05) * 1.1
+    fibres = fbm(rng, size, 48, 3)
+    diffuse = _colour_field(paper, fibres, 0.03)
+    rough = rng.uniform(0.3, 0.9) + 0.03 * fibres
+    spec = _grey(_f0(rng, 0.035, 0.05), size)
+    height = 0.0004 * fibres
+    foil_layer = rng.integers(-1, 3) if rng.random() < 0.35 else -1
+    for ink in range(int(rng.integers(1, 4))):
+        kind = rng.choice(["stripes", "dots", "plaid", "blobs"])
+        k = int(rng.integers(2, 16))
+        if kind == "stripes":
+            t = (u * k + (v * k if rng.random() < 0.4 else 0)) % 1.0
+            mask = smoothstep(0.0, 0.02, t) * (1 - smoothstep(rng.uniform(0.1, 0.5), rng.uniform(0.5, 0.52), t))
+        elif kind == "dots":
+            fu, fv = (u * k) % 1.0 - 0.5, (v * k + 0.5 * (np.floor(u * k) % 2)) % 1.0 - 0.5
+            mask = 1 - smoothstep(0.2, 0.22, np.sqrt(fu**2 + fv**2) / rng.uniform(0.5, 1.5))
+        elif kind == "plaid":
+            w = rng.uniform(0.1, 0.4)
+            mask = np.maximum(((u * k) % 1.0 < w).astype(_F32), ((v * k) % 1.0 < w).astype(_F32)) * 0.7
+        else:
+            mask = smoothstep(0.3, 0.4, fbm(rng, size, rng.uniform(4, 12), 3))
+        mask = np.broadcast_to(np.asarray(mask, _F32), (size, size))
+        if ink == foil_layer:
+            _, f0 = pick_metal(rng, ("gold", "silver", "copper", "aluminium"))
+            diffuse = _lerp(diffuse, np.broadcast_to(f0 * 0.01, (size, size, 3)), mask)
+            spec = _lerp(spec, np.broadcast_to(f0, (size, size, 3)), mask)
+            rough = _lerp(rough, np.full((size, size), rng.uniform(0.15, 0.4), _F32), mask)
+            height = height + 0.001 * mask
+        else:
+            ink_col = pick_colour(rng, "paint", 0.1)
+            # Inks are translucent: they multiply the paper's colour.
+            diffuse = _lerp(diffuse, diffuse * np.clip(ink_col / np.maximum(paper, 0.05), 0, 1.5), mask)
+    return Layer(diffuse.astype(_F32), spec, np.asarray(rough, _F32), height.astype(_F32))
+
+
+def plastic(rng: np.random.Generator, size: int) -> Layer:
+    """Moulded plastic: a uniform (often saturated) colour, stippled, grained or smooth with
+    ribs; bump tops glossier than the hollows."""
+    col = pick_colour(rng, "paint", 0.12)
+    kind = rng.choice(["stipple", "grain", "smooth"])
+    if kind == "stipple":
+        tex = normalize01(fbm(rng, size, rng.uniform(24, 96), 2, 0.4))
+        depth = rng.uniform(0.0005, 0.002)
+    elif kind == "grain":
+        cells = int(rng.integers(30, 80))
+        tex = smoothstep(0.0, 0.15, voronoi(rng, size, cells, 1.0).edge)
+        depth = rng.uniform(0.0005, 0.0015)
+    else:
+        tex = 0.5 + 0.1 * fbm(rng, size, 8, 3)
+        depth = rng.uniform(0.0002, 0.0008)
+    height = depth * tex
+    if rng.random() < 0.3:
+        ribs = _motif(rng, size)
+        height = height + rng.uniform(0.002, 0.008) * ribs
+    diffuse = _colour_field(col, fbm(rng, size, 4, 3), 0.04)
+    rough = rng.uniform(0.2, 0.65) - rng.uniform(0.0, 0.2) * (tex - 0.5)
+    scratch = _scratches(rng, size, rng.uniform(0.0, 0.03), 2, 0.8) if rng.random() < 0.4 else 0.0
+    rough = rough + 0.15 * scratch
+    height = height - 0.0005 * scratch
+    spec = _grey(_f0(rng, 0.04, 0.05), size)
+    return Layer(diffuse, spec, np.asarray(rough, _F32), np.asarray(height, _F32))
+
+
 def mix_layers(a: Layer, b: Layer, mask: np.ndarray) -> Layer:
     """Blend two layers: ``b`` where ``mask`` (``(H, W)`` in [0, 1]) is 1, ``a`` where 0."""
     return Layer(
@@ -564,6 +697,19 @@ FAMILY_FUNCTIONS: dict[str, FamilyFn] = {
     "asphalt": asphalt,
     "terrazzo": terrazzo,
     "painted": painted,
+    "embossed": embossed,
+    "printed": printed,
+    "plastic": plastic,
+}
+
+#: Families that are metal everywhere ("always") or in some draws or regions ("sometimes");
+#: every other family is dielectric everywhere.
+FAMILY_METAL: dict[str, str] = {
+    "brushed_metal": "always",
+    "hammered_metal": "always",
+    "painted": "sometimes",
+    "embossed": "sometimes",
+    "printed": "sometimes",
 }
 
 #: Family name -> one-line description (first line of the function's docstring).

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ...conventions import CHANNEL_SLICES, MAP_NAMES, TOTAL_CHANNELS
-from .families import FAMILY_DESCRIPTIONS, FAMILY_FUNCTIONS, Layer, mix_layers
+from .families import FAMILY_DESCRIPTIONS, FAMILY_FUNCTIONS, FAMILY_METAL, FamilyFn, Layer, mix_layers
 from .noise import blur, fbm, smoothstep
 
 __all__ = [
@@ -46,7 +46,7 @@ __all__ = [
 ]
 
 #: Probability that a material drawn without a family is a mix of two families.
-DEFAULT_MIX_PROBABILITY = 0.3
+DEFAULT_MIX_PROBABILITY = 0.25
 
 #: Roughness is clamped to this range: below ~0.05 the GGX lobe is narrower than a pixel.
 ROUGHNESS_RANGE: tuple[float, float] = (0.05, 1.0)
@@ -60,16 +60,26 @@ _F32 = np.float32
 
 @dataclass(frozen=True)
 class FamilySpec:
-    """A structural family: its name, one-line description and ``(rng, size) -> Layer`` function."""
+    """A structural family.
+
+    Attributes:
+        name: registry key.
+        description: one line.
+        fn: ``(rng, size) -> Layer``.
+        metal: ``"never"`` (dielectric everywhere), ``"always"`` (metal everywhere) or
+            ``"sometimes"`` (some draws or some regions are metal).
+    """
 
     name: str
     description: str
-    fn: object
+    fn: FamilyFn
+    metal: str
 
 
 #: Family name -> :class:`FamilySpec`. Use :func:`get_family` for a checked lookup.
 FAMILIES: dict[str, FamilySpec] = {
-    name: FamilySpec(name, FAMILY_DESCRIPTIONS[name], fn) for name, fn in FAMILY_FUNCTIONS.items()
+    name: FamilySpec(name, FAMILY_DESCRIPTIONS[name], fn, FAMILY_METAL.get(name, "never"))
+    for name, fn in FAMILY_FUNCTIONS.items()
 }
 
 
@@ -149,7 +159,7 @@ def _mix_mask(rng: np.random.Generator, a: Layer, b: Layer, size: int) -> np.nda
     Either plain noise patches, or height-driven: ``b`` settles in ``a``'s hollows (dirt, sand,
     moss in joints) or ``b`` shows where it stands higher than ``a``.
     """
-    noise = fbm(rng, size, rng.uniform(2, 8), 5, rng.uniform(0.4, 0.65))
+    noise = fbm(rng, size, rng.uniform(2, 6), 4, rng.uniform(0.35, 0.55))
     kind = rng.random()
     if kind < 0.4:
         field = noise

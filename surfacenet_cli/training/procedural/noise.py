@@ -92,7 +92,7 @@ def fbm(
 
     Args:
         cells: cells per side of the coarsest octave (or ``(v, u)`` pair, anisotropic).
-        octaves: number of octaves; octaves finer than a pixel are skipped.
+        octaves: number of octaves; octaves finer than a pixel are clamped to it or skipped.
         persistence: amplitude ratio between successive octaves.
         lacunarity: frequency ratio between successive octaves.
 
@@ -102,9 +102,9 @@ def fbm(
     cv, cu = (cells, cells) if np.isscalar(cells) else cells
     out = np.zeros((size, size), dtype=np.float32)
     amp = 1.0
-    for _ in range(octaves):
-        if min(cv, cu) > size:
-            break
+    for octave in range(octaves):
+        if octave > 0 and min(cv, cu) > size * lacunarity:
+            break  # the previous octave was already at pixel scale
         out += amp * value_noise(rng, size, (max(1, round(cv)), max(1, round(cu))))
         amp *= persistence
         cv *= lacunarity

@@ -23,7 +23,7 @@ __all__ = [
 ]
 
 #: Lowest/highest linear albedo a jittered dielectric colour may take.
-ALBEDO_RANGE: tuple[float, float] = (0.02, 0.8)
+ALBEDO_RANGE: tuple[float, float] = (0.025, 0.8)
 
 #: Range of dielectric specular (F0, grey): 0.02 (water, fabric) to 0.08 (gems, glazes).
 DIELECTRIC_F0: tuple[float, float] = (0.02, 0.08)
