@@ -439,7 +439,9 @@ def _check_convention(normal_convention: str) -> None:
 
 def _as_map_array(map_name: str, values: np.ndarray) -> np.ndarray:
     spec = map_spec(map_name)
-    a = np.array(values, dtype=np.float32)  # a copy: encoding works in place
+    # A C-ordered copy: encoding works in place, and OIIO refuses arrays whose channels are not
+    # contiguous (a channels-last view of a (C, H, W) model output, for instance).
+    a = np.array(values, dtype=np.float32, order="C")
     if a.ndim == 2 and spec.channels == 1:
         a = a[:, :, None]
     if a.ndim != 3 or a.shape[2] != spec.channels:
@@ -642,7 +644,7 @@ def write_map(path: str | os.PathLike, map_name: str, values: np.ndarray, *, fmt
         spec.attribute("ImageDescription", json.dumps({"surfacenet": own}, sort_keys=True))
 
     if file_format.integer:
-        pixels = np.rint(file_values * file_format.max_code).astype(file_format.pixel_type)
+        pixels = np.rint(file_values * file_format.max_code).astype(file_format.pixel_type, order="C")
     else:
         pixels = np.ascontiguousarray(file_values)
 

@@ -158,6 +158,18 @@ def test_write_read_round_trip(tmp_path, fmt_name, map_name):
     assert meta["surfacenet:model_sha256"] == "ab" * 32
 
 
+@pytest.mark.parametrize("fmt_name", ["png", "exr"])
+def test_write_accepts_strided_views(tmp_path, fmt_name):
+    """Maps sliced channels-last out of a (10, H, W) model output are not C-contiguous."""
+    stacked = np.random.default_rng(0).random((10, H, W)).astype(np.float32)
+    hwc = np.moveaxis(stacked, 0, -1)
+    for name, channels in (("diffuse", slice(0, 3)), ("roughness", slice(6, 7)), ("specular", slice(7, 10))):
+        path = tmp_path / f"{name}.{sio.FORMATS[fmt_name].extension}"
+        sio.write_map(path, name, hwc[:, ::-1, channels], fmt=fmt_name)
+        tol = 1e-3 if fmt_name == "exr" else 0.01
+        np.testing.assert_allclose(sio.read_map(path, name), hwc[:, ::-1, channels], atol=tol)
+
+
 def test_integer_encodings_golden_codes(tmp_path):
     """Hand-computed 8-bit codes of constant maps."""
     shape = (16, 16)
