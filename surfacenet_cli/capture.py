@@ -331,8 +331,12 @@ def _write_all(maps: Mapping[str, np.ndarray], targets: Mapping[str, Path], opti
             temp = target.with_name(f".{target.stem}.partial-{token}{target.suffix}")
             temps[name] = temp
             try:
-                write_map(temp, name, maps[name], fmt=options.fmt, normal_convention=options.normal_convention,
+                # The blend buffer is channels-first; the writer wants channels-last rows. One
+                # map at a time, so only one map-sized copy exists at once.
+                values = np.ascontiguousarray(maps[name])
+                write_map(temp, name, values, fmt=options.fmt, normal_convention=options.normal_convention,
                           metadata=metadata)
+                del values
             except ImageWriteError as exc:
                 # Name the file the user asked for, not our temporary one.
                 raise ImageWriteError(str(exc).replace(str(temp), str(target))) from None

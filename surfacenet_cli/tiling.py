@@ -307,7 +307,8 @@ def tiled_inference(
         on_tile: called as ``on_tile(done, total)`` after every batch.
 
     Returns:
-        ``(H, W, out_channels)`` float32 blend of the tile outputs.
+        ``(H, W, out_channels)`` float32 blend of the tile outputs (a channels-last view of a
+        channels-first buffer; ``np.ascontiguousarray`` it if needed).
     """
     if image.shape[:2] != (grid.height, grid.width):
         raise ValueError(f"image is {image.shape[:2]}, grid was planned for {(grid.height, grid.width)}")
@@ -316,7 +317,9 @@ def tiled_inference(
     mode = grid.pad_mode
     indices = (source_indices(grid.rows, mode), source_indices(grid.cols, mode))
     row_w, col_w = axis_weights(grid.rows), axis_weights(grid.cols)
-    out = np.zeros((grid.height, grid.width, out_channels), dtype=np.float32)
+    # Channels-first storage, returned as a channels-last view: tile outputs are (C, h, w), so
+    # blending them into a (C, H, W) buffer runs over contiguous rows (several times faster).
+    out = np.zeros((out_channels, grid.height, grid.width), dtype=np.float32).transpose(1, 2, 0)
     tiles = list(iter_tiles(grid))
     done = 0
     for b0 in range(0, len(tiles), batch):
