@@ -113,6 +113,11 @@ def capture(paths, output_dir, recursive, maps, fmt, model, tile, overlap, batch
         entries = collect_inputs(paths, recursive=recursive, stdin=sys.stdin)
     except InputError as exc:
         raise click.UsageError(str(exc)) from None
+    if not entries:
+        # Only possible with `-` and an empty stdin: like `xargs -r`, nothing to do is success.
+        if not quiet:
+            click.echo("surfacenet capture: nothing to capture (no paths on stdin)", err=True)
+        return
     options = CaptureOptions(maps=maps, fmt=fmt, output_dir=output_dir, tile=tile, overlap=overlap,
                              batch=batch, seamless=seamless, normal_convention=normal_convention,
                              max_pixels=max_pixels, skip_existing=skip_existing)

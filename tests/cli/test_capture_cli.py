@@ -253,3 +253,40 @@ def test_seamless_and_size_options_run(tmp_path, model):
     rec = records(result)[0]
     assert (rec["width"], rec["height"]) == (47, 33) and rec["tiles"] > 1
     assert os.path.isfile(rec["outputs"]["diffuse"])
+
+
+def test_folder_scan_recursive_hidden_and_own_outputs(tmp_path, model):
+    root = tmp_path / "shots"
+    (root / "sub" / "deeper").mkdir(parents=True)
+    (root / ".hidden").mkdir()
+    top = random_photo(root / "top.png")
+    deep = random_photo(root / "sub" / "deeper" / "deep.jpg")
+    random_photo(root / ".secret.png")
+    random_photo(root / ".hidden" / "h.png")
+    (root / "notes.txt").write_text("not an image")
+    random_photo(root / "top_normal.png")  # looks like an output of top.png: not an input
+    lone = random_photo(root / "sub" / "wall_normal.png")  # no wall.* beside it: a photo
+    flat = invoke(str(root), "--model", str(model), "-o", str(tmp_path / "o1"), "--json")
+    assert [r["input"] for r in records(flat)] == [str(top)]
+    deep_run = invoke(str(root), "-r", "--model", str(model), "-o", str(tmp_path / "o2"), "--json")
+    assert deep_run.exit_code == 0, deep_run.stderr
+    assert sorted(r["input"] for r in records(deep_run)) == sorted([str(top), str(deep), str(lone)])
+
+
+def test_an_output_may_not_overwrite_another_input(tmp_path, model):
+    a = random_photo(tmp_path / "a.png", seed=1)
+    a_normal = random_photo(tmp_path / "a_normal.png", seed=2)  # given explicitly: it is an input
+    photo_bytes = a_normal.read_bytes()
+    result = invoke(str(a), str(a_normal), "--model", str(model), "--json")
+    assert result.exit_code == 1
+    status = {r["input"]: r for r in records(result)}
+    assert "would overwrite the input" in status[str(a)]["error"]
+    assert status[str(a_normal)]["status"] == "ok"
+    assert a_normal.read_bytes() == photo_bytes  # still the photo, not a map of a.png
+    assert not (tmp_path / "a_diffuse.png").exists()
+
+
+def test_empty_stdin_is_nothing_to_do(model):
+    result = invoke("-", "--model", str(model), stdin="")
+    assert result.exit_code == 0
+    assert "nothing to capture" in result.stderr
