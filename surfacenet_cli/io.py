@@ -87,8 +87,10 @@ MAX_PIXELS_ENV = "SURFACENET_MAX_PIXELS"
 MIN_SIDE = 16
 
 _FLOAT_TYPES = (oiio.BASETYPE.HALF, oiio.BASETYPE.FLOAT, oiio.BASETYPE.DOUBLE)
-# Pseudo-formats OIIO lists that are not image files one would scan a folder for.
-_NOT_IMAGE_FORMATS = {"null", "term"}
+# What OIIO lists but a folder scan should not pick up: pseudo-formats (null, term), depth
+# buffers (zfile), and ".z", which is far more often a compressed file than an IFF image.
+_NOT_IMAGE_FORMATS = {"null", "term", "zfile"}
+_NOT_IMAGE_EXTENSIONS = {"z"}
 
 
 # --- formats ----------------------------------------------------------------------------------------
@@ -152,14 +154,18 @@ def get_format(name: str) -> FileFormat:
 
 
 def list_readable_extensions() -> tuple[str, ...]:
-    """Lower-case file extensions (no dot) of every image format this OpenImageIO build reads."""
+    """Lower-case file extensions (no dot) of the image formats this OpenImageIO build reads.
+
+    A file with another extension may still be readable (OIIO also tries every reader on the
+    content); this list is what a folder scan looks for.
+    """
     exts = set()
     for entry in oiio.get_string_attribute("extension_list").split(";"):
         fmt, _, names = entry.partition(":")
         if fmt in _NOT_IMAGE_FORMATS:
             continue
         exts.update(e.lower() for e in names.split(",") if e)
-    return tuple(sorted(exts))
+    return tuple(sorted(exts - _NOT_IMAGE_EXTENSIONS))
 
 
 def is_readable_image(path: str | os.PathLike) -> bool:
@@ -219,15 +225,29 @@ def _check_file(path: str) -> None:
 _STDERR_LOCK = threading.Lock()
 
 
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _is_png(path: str) -> bool:
+    try:
+        with open(path, "rb") as f:
+            return f.read(8) == _PNG_SIGNATURE
+    except OSError:
+        return False
+
+
 @contextmanager
-def _native_stderr_silenced() -> Iterator[None]:
-    """Send file descriptor 2 to /dev/null while a codec runs.
+def _native_stderr_silenced(active: bool = True) -> Iterator[None]:
+    """Send file descriptor 2 to /dev/null while libpng runs (when ``active``).
 
     libpng prints "libpng error: ..." on the process's stderr before OIIO reports the same
     problem through ``geterror()``; that would be a second, raw line next to the one-line
-    message the user gets. Python-level writes of other threads meanwhile are lost too, so this
-    covers only the decoding calls themselves.
+    message the user gets. The other codecs report through OIIO only. Writes of other threads
+    to stderr meanwhile are lost too, hence only around PNG decoding calls.
     """
+    if not active:
+        yield
+        return
     with _STDERR_LOCK:
         try:
             sys.stderr.flush()
@@ -252,7 +272,7 @@ def _open(path: str) -> oiio.ImageInput:
     # by alpha, which would darken the photo where alpha < 1 once alpha is dropped.
     config = oiio.ImageSpec()
     config.attribute("oiio:UnassociatedAlpha", 1)
-    with _native_stderr_silenced():
+    with _native_stderr_silenced(_is_png(path)):
         inp = oiio.ImageInput.open(path, config)
     if inp is None:
         reason = oiio.geterror()
@@ -276,7 +296,7 @@ def _read_channels(inp: oiio.ImageInput, path: str, chbegin: int, chend: int,
     ``float``: integer files normalised to [0, 1]; ``uint8`` / ``uint16``: integer codes (OIIO
     rescales other bit depths to the requested one).
     """
-    with _native_stderr_silenced():
+    with _native_stderr_silenced(inp.format_name() == "png"):
         data = inp.read_image(0, 0, chbegin, chend, pixel_type)
     # OIIO hands back what it decoded of a truncated JPEG and only flags the error.
     if data is None or inp.has_error:

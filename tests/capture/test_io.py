@@ -98,7 +98,7 @@ def test_format_registry():
 def test_readable_extensions():
     exts = sio.list_readable_extensions()
     assert {"jpg", "jpeg", "png", "tif", "tiff", "exr", "hdr", "webp"} <= set(exts)
-    assert "null" not in exts and "term" not in exts
+    assert not {"null", "term", "zfile", "z"} & set(exts)
     assert all(e == e.lower() and not e.startswith(".") for e in exts)
     assert sio.is_readable_image("a/B.JPG") and sio.is_readable_image("x.exr")
     assert not sio.is_readable_image("notes.txt") and not sio.is_readable_image("README")
@@ -568,9 +568,10 @@ def test_bad_files_raise_one_line_errors_naming_the_file(tmp_path, capfd):
 
 
 def test_stderr_works_after_a_silenced_decode(tmp_path, capfd):
-    (tmp_path / "text.png").write_text("no")
-    with pytest.raises(ImageReadError):
-        sio.read_image(tmp_path / "text.png")
+    whole = open(write_oiio(tmp_path / "whole.png", random_codes((64, 64, 3))), "rb").read()
+    (tmp_path / "cut.png").write_bytes(whole[: len(whole) // 2])
+    with pytest.raises(ImageReadError, match="truncated"):
+        sio.read_image(tmp_path / "cut.png")
     os.write(2, b"still here\n")
     assert capfd.readouterr().err == "still here\n"
 
