@@ -95,7 +95,7 @@ def test_dielectrics_have_grey_specular_in_plausible_range(one_per_family):
     for family in DIELECTRIC_FAMILIES:
         for m in one_per_family[family]:
             s = m.specular
-            assert s.min() >= 0.02 * 0.5 and s.max() <= 0.08 + 1e-6, family  # grime may darken F0
+            assert s.min() >= 0.02 - 1e-6 and s.max() <= 0.08 + 1e-6, family
             np.testing.assert_array_equal(s[..., 0], s[..., 1], err_msg=family)
             np.testing.assert_array_equal(s[..., 1], s[..., 2], err_msg=family)
             # Natural albedo: most pixels within 0.03–0.8 linear, not saturated random RGB.
@@ -121,10 +121,11 @@ def test_metals_have_near_black_diffuse_and_metal_specular(one_per_family):
 
 
 def test_roughness_follows_structure():
-    # Mortar (low height) is rougher than the bricks it separates, on every draw.
+    # Mortar (low height) is rougher than the bricks it separates, on every draw of the family
+    # (before the finishing pass, whose rare wetness may pool smooth water in the joints).
     for seed in range(4):
-        m = generate_material(seed, 128, "bricks")
-        h, r = m.height[..., 0], m.roughness[..., 0]
+        layer = get_family("bricks").fn(np.random.default_rng(seed), 128)
+        h, r = layer.height, layer.roughness
         low, high = h < np.quantile(h, 0.05), h > np.quantile(h, 0.5)
         assert r[low].mean() > r[high].mean() + 0.05, seed
 

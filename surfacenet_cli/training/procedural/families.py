@@ -712,7 +712,8 @@ FAMILY_METAL: dict[str, str] = {
     "printed": "sometimes",
 }
 
-#: Family name -> one-line description (first line of the function's docstring).
+#: Family name -> one-line description (first paragraph of the function's docstring).
 FAMILY_DESCRIPTIONS: dict[str, str] = {
-    name: (fn.__doc__ or "").strip().splitlines()[0] for name, fn in FAMILY_FUNCTIONS.items()
+    name: " ".join(line.strip() for line in (fn.__doc__ or "").strip().split("\n\n")[0].splitlines())
+    for name, fn in FAMILY_FUNCTIONS.items()
 }

@@ -183,17 +183,33 @@ def _orient(x: np.ndarray, k: int) -> np.ndarray:
 
 
 def _finish(rng: np.random.Generator, layer: Layer, size: int) -> Layer:
-    """Grime and wear shared by all families, then clamps to the physical ranges."""
-    diffuse, rough, spec = layer.diffuse, layer.roughness, layer.specular
+    """Variation shared by all families, then clamps to the physical ranges.
+
+    - brightness: one log-normal albedo gain per material (real sets hold many dark materials),
+      never brightening past 0.8;
+    - gloss: roughness raised to a random power (keeps its structure, widens the range);
+    - grime (half the draws): a dielectric dirt film, darker, rougher, F0 towards 0.035;
+    - wetness (a few draws): water in the hollows, darker and nearly mirror-smooth;
+    - occlusion baked into the albedo in crevices, as scanned and artist materials have it.
+    """
+    diffuse, rough, spec, h = layer.diffuse, layer.roughness, layer.specular, layer.height
+    gain = np.exp(rng.normal(-0.1, 0.3))
+    diffuse = diffuse * np.float32(min(gain, max(1.0, 0.8 / max(float(diffuse.max()), 1e-3))))
+    rough = np.clip(rough, 0.0, 1.0) ** np.float32(np.exp(rng.normal(0.1, 0.25)))
     if rng.random() < 0.5:
         grime = smoothstep(-0.5, 2.0, fbm(rng, size, rng.uniform(2, 6), 5)) * rng.uniform(0.1, 0.4)
         tint = np.array([0.9, 0.85, 0.75], _F32)
         diffuse = diffuse * (1 - grime[..., None] * (1 - 0.5 * tint))
         rough = rough + 0.3 * grime
-        spec = spec * (1 - 0.5 * grime)[..., None]
-    # Occlusion baked into the albedo, as in scanned and artist materials (slightly).
-    h = layer.height
+        spec = spec + grime[..., None] * (0.035 - spec)
     relief = float(h.max() - h.min())
+    if relief > 0 and rng.random() < 0.08:
+        low = (h.mean() - h) / (h.std() + 1e-9) + 0.5 * fbm(rng, size, rng.uniform(2, 6), 3)
+        wet = smoothstep(-0.2, 0.2, low - rng.uniform(-1.0, 1.0))
+        diffuse = diffuse * (1 - rng.uniform(0.2, 0.45) * wet)[..., None]
+        rough = rough + wet * (rng.uniform(0.05, 0.15) - rough)
+        spec = spec + wet[..., None] * (0.02 - spec) * (spec < 0.1)  # water film F0 0.02 on dielectrics
+        h = h + wet * (np.quantile(h, 0.3) - h) * (h < np.quantile(h, 0.3))  # flat puddle surfaces
     if relief > 0:
         crevice = np.clip((blur(h, 3.0 * size / 256) - h) / (0.3 * relief), 0, 1)
         diffuse = diffuse * (1 - rng.uniform(0.0, 0.35) * crevice)[..., None]
@@ -204,7 +220,7 @@ def _finish(rng: np.random.Generator, layer: Layer, size: int) -> Layer:
         np.clip(diffuse, 0.0, MAX_ALBEDO).astype(_F32),
         np.clip(spec, 0.0, 1.0).astype(_F32),
         np.clip(rough, *ROUGHNESS_RANGE).astype(_F32),
-        h.astype(_F32),
+        np.asarray(h, _F32),
     )
 
 
