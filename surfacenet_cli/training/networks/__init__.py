@@ -1,0 +1,32 @@
+"""SurfaceNet networks: the generator (registry :data:`GENERATORS`) and discriminators
+(registry :data:`DISCRIMINATORS`), both built from config dicts."""
+
+from __future__ import annotations
+
+from .discriminator import DISCRIMINATORS, DiscriminatorConfig, build_discriminator, discriminator_config
+from .flops import count_flops, count_parameters
+from .generator import (
+    DEFAULT_GENERATOR,
+    GENERATORS,
+    GeneratorConfig,
+    SurfaceNetGenerator,
+    activate_maps,
+    build_generator,
+    generator_config,
+)
+
+__all__ = [
+    "DEFAULT_GENERATOR",
+    "GENERATORS",
+    "GeneratorConfig",
+    "SurfaceNetGenerator",
+    "activate_maps",
+    "build_generator",
+    "generator_config",
+    "DISCRIMINATORS",
+    "DiscriminatorConfig",
+    "build_discriminator",
+    "discriminator_config",
+    "count_flops",
+    "count_parameters",
+]

@@ -1,0 +1,292 @@
+"""The SurfaceNet generator: atrous ResNet + ASPP encoder, upsampling decoder with input skips,
+shared full-resolution features and one head per map.
+
+Layout (paper, Sec. 3.1; ``H, W`` multiples of 8)::
+
+    photo (B,3,H,W) in [-1,1] ─ ResNet (output stride 8) ─ ASPP ──> (B,A,H/8,W/8)
+      ├─ area-downsampled photo ─┐
+      │              [cat] ─ ConvTranspose 4×4/2 + BN + ReLU + residual layers ─> H/4
+      ├─ ...                    (×3: H/4, H/2, H)
+      └─ full-res photo ─ [cat] ─ optional 3×3 refine blocks ─> F shared maps at (H, W)
+    F maps ─ head per map (conv) ─ activations ─> (B,10,H,W), order of conventions.MAP_NAMES
+
+Heads enforce the ranges of :mod:`surfacenet_cli.conventions`: diffuse, roughness and specular
+through a sigmoid (in [0, 1]); the normal head predicts (x, y) through ``tanh`` and z through
+``softplus + 1e-3`` (so z > 0) and is normalised to unit length. Activations are computed in
+float32 even under bf16 autocast, so the output is always float32.
+
+Paper Table 3 variants: ``decoder="interpolate"`` (base: ASPP features bilinearly upsampled to
+full resolution, one 3×3 conv-BN-ReLU) vs ``"learned"`` (the transposed-convolution cascade), and
+``input_skips`` on/off (concatenating the downsampled photo at every decoder stage).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ...conventions import MAP_NAMES, MAPS
+from .aspp import ASPPHead
+from .backbone import BasicBlock, ResNet, load_torchvision_weights
+
+__all__ = [
+    "DEFAULT_GENERATOR",
+    "activate_maps",
+    "GeneratorConfig",
+    "GENERATORS",
+    "SurfaceNetGenerator",
+    "build_generator",
+    "generator_config",
+]
+
+DECODERS = ("learned", "interpolate")
+INPUT_NORMS = ("none", "imagenet")
+_IMAGENET_MEAN = (0.485, 0.456, 0.406)
+_IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+@dataclass(frozen=True)
+class GeneratorConfig:
+    """Everything that defines a generator's architecture (the checkpoint's ``generator_config``).
+
+    Attributes:
+        name: preset the config derives from (informational once resolved).
+        block, layers, widths, stem: the ResNet backbone (see :class:`ResNet`).
+        aspp_channels: width of ASPP and of its 3×3 refinement.
+        aspp_rates: atrous rates of the three 3×3 ASPP branches.
+        aspp_dropout: dropout after the ASPP projection.
+        decoder: ``"learned"`` (transposed convs) or ``"interpolate"`` (Table 3 base).
+        decoder_channels: widths of the three upsampling blocks (at H/4, H/2, H); the last one is
+            the number of shared full-resolution feature maps (paper: 256).
+        residual_layers: residual (BasicBlock) layers after each upsampling: one count for all three
+            blocks or one per block (refine blocks use the last).
+        refine_blocks: extra full-resolution conv-BN-ReLU + residual blocks (authors' code: 1).
+        input_skips: concatenate the area-downsampled photo before every decoder stage.
+        head_kernel: kernel size of each map head (authors' code: 1).
+        input_norm: ``"imagenet"`` re-normalises the [-1, 1] photo with ImageNet mean/std (for
+            torchvision ImageNet backbone weights); ``"none"`` feeds it as is.
+        backbone_weights: optional path of a torchvision-format ResNet state_dict, loaded at build
+            time (not stored in a resolved config: the weights then live in the state_dict).
+    """
+
+    name: str = "custom"
+    block: str = "basic"
+    layers: tuple[int, ...] = (2, 2, 2, 2)
+    widths: tuple[int, ...] = (64, 128, 256, 512)
+    stem: int = 64
+    aspp_channels: int = 256
+    aspp_rates: tuple[int, ...] = (12, 24, 36)
+    aspp_dropout: float = 0.0
+    decoder: str = "learned"
+    decoder_channels: tuple[int, ...] = (256, 256, 256)
+    residual_layers: int | tuple[int, ...] = 1
+    refine_blocks: int = 0
+    input_skips: bool = True
+    head_kernel: int = 1
+    input_norm: str = "none"
+    backbone_weights: str | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-able dict (tuples as lists); ``build_generator`` accepts it back."""
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+
+
+#: preset name -> config. ``compact`` is the default for CPU training and capture.
+GENERATORS: dict[str, GeneratorConfig] = {
+    # Paper: DeepLabV3 ResNet-101 at output stride 8, ASPP 256, 256 shared full-res maps.
+    "paper": GeneratorConfig(
+        name="paper", block="bottleneck", layers=(3, 4, 23, 3), widths=(64, 128, 256, 512), stem=64,
+        aspp_channels=256, aspp_dropout=0.5, decoder_channels=(256, 256, 256), refine_blocks=1,
+    ),
+    # The authors' released code: the same with ResNet-50.
+    "resnet50": GeneratorConfig(
+        name="resnet50", block="bottleneck", layers=(3, 4, 6, 3), widths=(64, 128, 256, 512), stem=64,
+        aspp_channels=256, aspp_dropout=0.5, decoder_channels=(256, 256, 256), refine_blocks=1,
+    ),
+    # CPU default: a narrow ResNet-18-like atrous trunk; see docs/readme/model.md for the measurements
+    # that chose it. Its state_dict names are frozen: trained checkpoints must keep loading.
+    "compact": GeneratorConfig(
+        name="compact", block="basic", layers=(2, 2, 2, 2), widths=(32, 64, 128, 128), stem=32,
+        aspp_channels=128, aspp_dropout=0.0, decoder_channels=(64, 32, 16), residual_layers=1,
+        refine_blocks=0, head_kernel=3,
+    ),
+}
+
+DEFAULT_GENERATOR = "compact"
+
+
+def generator_config(config: Mapping[str, Any] | GeneratorConfig | str | None = None) -> GeneratorConfig:
+    """Resolve ``config`` into a :class:`GeneratorConfig`.
+
+    ``config`` is a preset name, a dict (its ``name`` picks the preset, default ``compact``; the
+    other keys override the preset's fields) or a config. Unknown names or keys raise ``ValueError``
+    listing the valid ones.
+    """
+    if isinstance(config, GeneratorConfig):
+        cfg = config
+    else:
+        if config is None or isinstance(config, str):
+            config = {"name": config or DEFAULT_GENERATOR}
+        overrides = dict(config)
+        name = overrides.pop("name", DEFAULT_GENERATOR)
+        if name not in GENERATORS:
+            raise ValueError(f"unknown generator {name!r}; valid generators: {', '.join(GENERATORS)}")
+        fields = {f.name for f in dataclasses.fields(GeneratorConfig)}
+        unknown = sorted(set(overrides) - fields)
+        if unknown:
+            raise ValueError(f"unknown generator option(s) {', '.join(unknown)}; valid: {', '.join(sorted(fields))}")
+        for key, value in overrides.items():
+            if isinstance(value, list):
+                overrides[key] = tuple(value)
+        cfg = dataclasses.replace(GENERATORS[name], **overrides)
+    if cfg.decoder not in DECODERS:
+        raise ValueError(f"unknown decoder {cfg.decoder!r}; valid decoders: {', '.join(DECODERS)}")
+    if cfg.input_norm not in INPUT_NORMS:
+        raise ValueError(f"unknown input_norm {cfg.input_norm!r}; valid: {', '.join(INPUT_NORMS)}")
+    if len(cfg.decoder_channels) != 3:
+        raise ValueError(f"decoder_channels needs 3 widths (H/4, H/2, H), got {list(cfg.decoder_channels)}")
+    if isinstance(cfg.residual_layers, tuple) and len(cfg.residual_layers) != 3:
+        raise ValueError(f"residual_layers needs 1 or 3 counts, got {list(cfg.residual_layers)}")
+    if cfg.head_kernel % 2 != 1:
+        raise ValueError(f"head_kernel must be odd, got {cfg.head_kernel}")
+    return cfg
+
+
+def _area_down(image: torch.Tensor, factor: int) -> torch.Tensor:
+    # H and W are multiples of 8, so box filtering by an exact power of two is the area
+    # downsampling and keeps sizes exact (and ONNX-exportable with dynamic shapes).
+    return image if factor == 1 else F.avg_pool2d(image, factor, stride=factor)
+
+
+class UpBlock(nn.Module):
+    """×2 transposed convolution + BN + ReLU, then residual layers: ``(B,in,h,w) -> (B,out,2h,2w)``."""
+
+    def __init__(self, in_ch: int, out_ch: int, residual_layers: int) -> None:
+        super().__init__()
+        # kernel 4, stride 2, padding 1 doubles any size exactly: (h - 1)·2 - 2 + 4 = 2h.
+        self.up = nn.ConvTranspose2d(in_ch, out_ch, 4, stride=2, padding=1, bias=False)
+        self.bn = nn.BatchNorm2d(out_ch)
+        self.relu = nn.ReLU(inplace=True)
+        self.res = nn.Sequential(*[BasicBlock(out_ch, out_ch) for _ in range(residual_layers)])
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.res(self.relu(self.bn(self.up(x))))
+
+
+class SameBlock(nn.Module):
+    """3×3 conv + BN + ReLU, then residual layers, at constant resolution."""
+
+    def __init__(self, in_ch: int, out_ch: int, residual_layers: int) -> None:
+        super().__init__()
+        self.conv = nn.Conv2d(in_ch, out_ch, 3, padding=1, bias=False)
+        self.bn = nn.BatchNorm2d(out_ch)
+        self.relu = nn.ReLU(inplace=True)
+        self.res = nn.Sequential(*[BasicBlock(out_ch, out_ch) for _ in range(residual_layers)])
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.res(self.relu(self.bn(self.conv(x))))
+
+
+def activate_maps(raw: Mapping[str, torch.Tensor]) -> torch.Tensor:
+    """Head outputs (pre-activation, per map) -> the ``(B, 10, H, W)`` float32 stack.
+
+    diffuse/roughness/specular: sigmoid -> [0, 1]; normal: ``(tanh x, tanh y, softplus z + 1e-3)``
+    normalised to unit length (z > 0).
+    """
+    out = []
+    for name in MAP_NAMES:
+        value = raw[name].float()
+        if name == "normal":
+            xy = torch.tanh(value[:, :2])
+            z = F.softplus(value[:, 2:3]) + 1e-3
+            n = torch.cat([xy, z], dim=1)
+            value = n / torch.sqrt((n * n).sum(dim=1, keepdim=True))
+        else:
+            value = torch.sigmoid(value)
+        out.append(value)
+    return torch.cat(out, dim=1)
+
+
+class SurfaceNetGenerator(nn.Module):
+    """Photo -> SVBRDF maps.
+
+    Shape:
+        input ``(B, 3, H, W)`` float, sRGB photo mapped to [-1, 1], H and W multiples of 8;
+        output ``(B, 10, H, W)`` float32 in the conventions (see :func:`activate_maps`).
+
+    Attributes:
+        config: the resolved :class:`GeneratorConfig` as a plain dict (``backbone_weights`` cleared).
+    """
+
+    def __init__(self, config: GeneratorConfig) -> None:
+        super().__init__()
+        self.config = dataclasses.replace(config, backbone_weights=None).to_dict()
+        self._cfg = config
+        self.input_skips = config.input_skips
+        self.learned = config.decoder == "learned"
+        if config.input_norm == "imagenet":
+            mean = torch.tensor(_IMAGENET_MEAN).view(1, 3, 1, 1)
+            std = torch.tensor(_IMAGENET_STD).view(1, 3, 1, 1)
+        else:
+            mean, std = torch.zeros(1, 3, 1, 1), torch.ones(1, 3, 1, 1)
+        # [-1, 1] -> ((x + 1) / 2 - mean) / std, as one affine map: x * scale + shift.
+        self.register_buffer("in_scale", (0.5 / std) if config.input_norm == "imagenet" else std, persistent=False)
+        self.register_buffer("in_shift", ((0.5 - mean) / std) if config.input_norm == "imagenet" else mean,
+                             persistent=False)
+        self.backbone = ResNet(config.block, config.layers, config.widths, config.stem)
+        if config.backbone_weights:
+            load_torchvision_weights(self.backbone, config.backbone_weights)
+        self.aspp = ASPPHead(self.backbone.out_channels, config.aspp_channels, config.aspp_rates, config.aspp_dropout)
+        skip = 3 if config.input_skips else 0
+        res = config.residual_layers
+        res = tuple(res) if isinstance(res, tuple) else (res,) * 3
+        if self.learned:
+            widths = (config.aspp_channels, *config.decoder_channels)
+            self.decoder = nn.ModuleList(UpBlock(widths[i] + skip, widths[i + 1], res[i]) for i in range(3))
+        else:
+            self.decoder = nn.ModuleList([SameBlock(config.aspp_channels + skip, config.decoder_channels[-1], 0)])
+        features = config.decoder_channels[-1]
+        self.refine = nn.ModuleList(
+            SameBlock(features + skip, features, res[-1]) for _ in range(config.refine_blocks)
+        )
+        self.features = features
+        pad = config.head_kernel // 2
+        self.heads = nn.ModuleDict(
+            {name: nn.Conv2d(features, MAPS[name].channels, config.head_kernel, padding=pad) for name in MAP_NAMES}
+        )
+
+    def _cat(self, feat: torch.Tensor, image: torch.Tensor, factor: int) -> torch.Tensor:
+        return torch.cat([feat, _area_down(image, factor).to(feat.dtype)], dim=1) if self.input_skips else feat
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        if not (torch.onnx.is_in_onnx_export() or torch.compiler.is_compiling() or torch.jit.is_tracing()):
+            if image.ndim != 4 or image.shape[1] != 3:
+                raise ValueError(f"generator input must be (B, 3, H, W), got {tuple(image.shape)}")
+            if image.shape[2] % 8 or image.shape[3] % 8:
+                raise ValueError(f"generator input H and W must be multiples of 8, got {tuple(image.shape[2:])}")
+        x = image * self.in_scale + self.in_shift
+        feat = self.aspp(self.backbone(x))
+        if self.learned:
+            for i, block in enumerate(self.decoder):
+                feat = block(self._cat(feat, image, 8 >> i))
+        else:
+            feat = F.interpolate(feat, size=image.shape[2:], mode="bilinear", align_corners=False)
+            feat = self.decoder[0](self._cat(feat, image, 1))
+        for block in self.refine:
+            feat = block(self._cat(feat, image, 1))
+        return activate_maps({name: head(feat) for name, head in self.heads.items()})
+
+
+def build_generator(config: Mapping[str, Any] | GeneratorConfig | str | None = None) -> SurfaceNetGenerator:
+    """Build a generator from a preset name or config dict (see :func:`generator_config`).
+
+    ``build_generator({"name": "compact"})``; ``build_generator({"name": "paper", "input_skips": False})``.
+    """
+    return SurfaceNetGenerator(generator_config(config))
+

@@ -1,0 +1,204 @@
+"""Generator and discriminator: shapes, ranges, unit normals, configs, torchvision key layout."""
+
+from __future__ import annotations
+
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from surfacenet_cli.conventions import CHANNEL_SLICES, MAP_NAMES, MAPS  # noqa: E402
+from surfacenet_cli.errors import ModelError  # noqa: E402
+from surfacenet_cli.training.networks import (  # noqa: E402
+    DISCRIMINATORS,
+    GENERATORS,
+    build_discriminator,
+    build_generator,
+    count_flops,
+    count_parameters,
+)
+from surfacenet_cli.training.networks.backbone import ResNet, load_torchvision_weights  # noqa: E402
+
+SIZES = [(256, 256), (320, 256), (264, 264)]
+
+
+@pytest.fixture(autouse=True)
+def _threads():
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+def _check_maps(out: torch.Tensor, batch: int, h: int, w: int) -> None:
+    assert out.shape == (batch, 10, h, w)
+    assert out.dtype == torch.float32
+    assert torch.isfinite(out).all()
+    for name in MAP_NAMES:
+        low, high = MAPS[name].value_range
+        values = out[:, CHANNEL_SLICES[name]]
+        assert values.min() >= low and values.max() <= high, name
+    normal = out[:, CHANNEL_SLICES["normal"]].double()
+    assert torch.allclose(normal.norm(dim=1), torch.ones_like(normal[:, 0]), atol=1e-5)
+    assert (normal[:, 2] > 0).all()
+
+
+def _forward(gen, h: int, w: int, batch: int = 1, bf16: bool = False) -> torch.Tensor:
+    torch.manual_seed(h * 1000 + w)
+    photo = torch.rand(batch, 3, h, w) * 2 - 1
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        return gen(photo)
+
+
+@pytest.mark.parametrize("size", SIZES, ids=lambda s: f"{s[0]}x{s[1]}")
+def test_compact_shapes_ranges_unit_normals(size):
+    gen = build_generator("compact").eval()
+    _check_maps(_forward(gen, *size, batch=2), 2, *size)
+
+
+@pytest.mark.parametrize("name", ["paper", "resnet50"])
+def test_big_configs_small_input(name):
+    gen = build_generator(name).eval()
+    _check_maps(_forward(gen, 48, 64), 1, 48, 64)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["paper", "resnet50"])
+def test_big_configs_shapes_ranges(name):
+    # bf16 autocast keeps this to seconds on CPU; the heads still run in float32.
+    gen = build_generator(name).eval()
+    for size in SIZES:
+        _check_maps(_forward(gen, *size, bf16=True), 1, *size)
+
+
+def test_train_mode_output_and_gradients_reach_every_parameter():
+    gen = build_generator("compact").train()
+    out = gen(torch.rand(2, 3, 64, 64) * 2 - 1)
+    _check_maps(out.detach(), 2, 64, 64)
+    (out * torch.randn_like(out)).sum().backward()
+    missing = [n for n, p in gen.named_parameters() if p.grad is None or not torch.isfinite(p.grad).all()]
+    assert not missing
+
+
+def test_bf16_autocast_output_is_float32_and_close():
+    gen = build_generator("compact").eval()
+    ref = _forward(gen, 64, 64)
+    out = _forward(gen, 64, 64, bf16=True)
+    assert out.dtype == torch.float32
+    assert (out - ref).abs().max() < 0.1
+
+
+def test_output_stride_8_backbone_and_dilations():
+    gen = build_generator("paper")
+    with torch.no_grad():
+        feats = gen.backbone(torch.zeros(1, 3, 256, 256))
+    assert feats.shape == (1, 2048, 32, 32)
+    # torchvision replace_stride_with_dilation=[False, True, True]: first block keeps the previous rate.
+    assert gen.backbone.layer3[0].conv2.dilation == (1, 1) and gen.backbone.layer3[1].conv2.dilation == (2, 2)
+    assert gen.backbone.layer4[0].conv2.dilation == (2, 2) and gen.backbone.layer4[2].conv2.dilation == (4, 4)
+    assert [c[0].dilation for c in gen.aspp[0].convs[1:4]] == [(12, 12), (24, 24), (36, 36)]
+
+
+def test_compact_budget():
+    gen = build_generator("compact")
+    assert count_parameters(gen) <= 8_000_000
+    assert count_flops(gen, torch.zeros(1, 3, 256, 256)) <= 40e9
+
+
+def test_flop_counter_hand_computed():
+    net = torch.nn.Sequential(torch.nn.Conv2d(3, 8, 3, padding=1), torch.nn.ConvTranspose2d(8, 4, 4, 2, 1))
+    # conv: 16·16 outputs × 8 ch × 3·3·3 MACs; transposed: 16·16 inputs × 8 ch × 4·4·4 MACs.
+    expected = 2 * (16 * 16 * 8 * 27 + 16 * 16 * 8 * 64)
+    assert count_flops(net, torch.zeros(1, 3, 16, 16)) == expected
+
+
+@pytest.mark.parametrize("variant", [{"decoder": "interpolate"}, {"input_skips": False},
+                                     {"decoder": "interpolate", "input_skips": False}])
+def test_table3_variants(variant):
+    gen = build_generator({"name": "compact", **variant}).eval()
+    _check_maps(_forward(gen, 64, 80), 1, 64, 80)
+    assert count_parameters(gen) != count_parameters(build_generator("compact"))
+
+
+def test_config_round_trip_rebuilds_same_architecture():
+    gen = build_generator({"name": "compact", "input_skips": False})
+    again = build_generator(gen.config)
+    assert {k: v.shape for k, v in gen.state_dict().items()} == {k: v.shape for k, v in again.state_dict().items()}
+    again.load_state_dict(gen.state_dict())
+
+
+def test_bad_configs_and_inputs():
+    with pytest.raises(ValueError, match="valid generators: .*compact"):
+        build_generator("nope")
+    with pytest.raises(ValueError, match="unknown generator option"):
+        build_generator({"name": "compact", "colour": 1})
+    with pytest.raises(ValueError, match="valid decoders"):
+        build_generator({"name": "compact", "decoder": "magic"})
+    gen = build_generator("compact")
+    with pytest.raises(ValueError, match="multiples of 8"):
+        gen(torch.zeros(1, 3, 60, 64))
+    with pytest.raises(ValueError, match=r"\(B, 3, H, W\)"):
+        gen(torch.zeros(1, 4, 64, 64))
+
+
+def test_backbone_keys_follow_torchvision():
+    # torchvision's resnet50 state_dict has 320 entries, 2 of them fc.*; resnet18: 122 (2 fc).
+    r50 = ResNet("bottleneck", (3, 4, 6, 3), (64, 128, 256, 512))
+    r18 = ResNet("basic", (2, 2, 2, 2), (64, 128, 256, 512))
+    assert len(r50.state_dict()) == 318 and len(r18.state_dict()) == 120
+    keys = set(r50.state_dict())
+    assert {"conv1.weight", "bn1.running_var", "layer1.0.downsample.0.weight", "layer1.0.downsample.1.bias",
+            "layer4.2.conv3.weight", "layer4.2.bn3.num_batches_tracked"} <= keys
+    assert r50.state_dict()["layer2.0.downsample.0.weight"].shape == (512, 256, 1, 1)
+
+
+def test_load_torchvision_weights(tmp_path):
+    source = ResNet("basic", (1, 1, 1, 1), (8, 16, 16, 16), stem=8)
+    for p in source.parameters():
+        torch.nn.init.normal_(p)
+    state = {f"module.{k}": v for k, v in source.state_dict().items()}
+    state["fc.weight"] = torch.zeros(10, 16)
+    path = tmp_path / "weights.pth"
+    torch.save({"state_dict": state}, path)
+    target = ResNet("basic", (1, 1, 1, 1), (8, 16, 16, 16), stem=8)
+    load_torchvision_weights(target, path)
+    for k, v in source.state_dict().items():
+        assert torch.equal(target.state_dict()[k], v)
+    gen = build_generator({"name": "compact", "layers": [1, 1, 1, 1], "widths": [8, 16, 16, 16], "stem": 8,
+                           "backbone_weights": str(path)})
+    assert torch.equal(gen.backbone.conv1.weight, source.conv1.weight)
+    assert gen.config["backbone_weights"] is None
+
+    state["module.conv1.weight"] = torch.zeros(8, 3, 5, 5)
+    torch.save(state, tmp_path / "wrong.pth")
+    with pytest.raises(ModelError, match="shapes do not match.*conv1.weight"):
+        load_torchvision_weights(target, tmp_path / "wrong.pth")
+    with pytest.raises(ModelError, match="missing"):
+        load_torchvision_weights(ResNet("basic", (1, 2, 1, 1), (8, 16, 16, 16), stem=8), path)
+    with pytest.raises(ModelError, match="not found"):
+        load_torchvision_weights(target, tmp_path / "absent.pth")
+    (tmp_path / "junk.pth").write_bytes(b"not a checkpoint")
+    with pytest.raises(ModelError, match="cannot read"):
+        load_torchvision_weights(target, tmp_path / "junk.pth")
+
+
+@pytest.mark.parametrize("with_image", [False, True])
+def test_patch_discriminator_14x14(with_image):
+    disc = build_discriminator({"name": "patch", "with_image": with_image, "base": 8})
+    convs = [m for m in disc.modules() if isinstance(m, torch.nn.Conv2d)]
+    assert len(convs) == 6 and convs[0].in_channels == (13 if with_image else 10)
+    maps = torch.rand(2, 10, 256, 256)
+    image = torch.rand(2, 3, 256, 256) * 2 - 1 if with_image else None
+    assert disc(maps, image).shape == (2, 1, 14, 14)
+    tall = torch.rand(1, 3, 320, 256) * 2 - 1 if with_image else None
+    assert disc(torch.rand(1, 10, 320, 256), tall).shape == (1, 1, 18, 14)
+
+
+def test_default_patch_discriminator_and_image_discriminator():
+    assert build_discriminator(None)(torch.rand(1, 10, 256, 256)).shape == (1, 1, 14, 14)
+    disc = build_discriminator({"name": "image", "base": 8, "with_image": True})
+    assert disc(torch.rand(3, 10, 256, 256), torch.rand(3, 3, 256, 256)).shape == (3, 1, 1, 1)
+    with pytest.raises(ValueError, match="pass the input photo"):
+        disc(torch.rand(3, 10, 256, 256))
+    with pytest.raises(ValueError, match="valid discriminators: patch, image"):
+        build_discriminator("mystery")
+    assert set(DISCRIMINATORS) == {"patch", "image"} and set(GENERATORS) >= {"paper", "resnet50", "compact"}
