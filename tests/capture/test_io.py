@@ -15,11 +15,13 @@ import zlib
 import numpy as np
 import OpenImageIO as oiio
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from image_files import ADOBE_RGB_COLORANTS, DISPLAY_P3_COLORANTS, cmyk_jpeg, make_icc_profile
 
 from surfacenet_cli import __version__
 from surfacenet_cli import io as sio
-from surfacenet_cli.conventions import MAP_NAMES, MAPS
+from surfacenet_cli.conventions import MAP_NAMES, MAPS, NORMAL_CONVENTIONS
 from surfacenet_cli.errors import ImageReadError, ImageWriteError, InputError
 
 with warnings.catch_warnings():
@@ -170,6 +172,25 @@ def test_write_accepts_strided_views(tmp_path, fmt_name):
         np.testing.assert_allclose(sio.read_map(path, name), hwc[:, ::-1, channels], atol=tol)
 
 
+@settings(max_examples=60, deadline=None)
+@given(name=st.sampled_from(MAP_NAMES), fmt_name=st.sampled_from(list(sio.FORMATS)),
+       convention=st.sampled_from(NORMAL_CONVENTIONS), seed=st.integers(0, 2**31 - 1))
+def test_encode_decode_are_inverse(name, fmt_name, convention, seed):
+    fmt = sio.FORMATS[fmt_name]
+    values = random_map(name, seed=seed, shape=(3, 5))
+    stored, encoding = sio.encode_map(name, values, integer=fmt.integer, normal_convention=convention)
+    if fmt.integer:
+        assert stored.min() >= 0.0 and stored.max() <= 1.0
+        stored = np.rint(stored * fmt.max_code) / fmt.max_code
+    back = sio.decode_map(name, stored, encoding, convention)
+    assert back.shape == values.shape and back.dtype == np.float32
+    if fmt.integer and encoding == "srgb":
+        np.testing.assert_allclose(oetf(back), oetf(values), atol=0.5 / fmt.max_code + 2e-6)
+    else:
+        step = (2.0 if encoding == "normal" else 1.0) * 0.5 / fmt.max_code if fmt.integer else 0.0
+        np.testing.assert_allclose(back, values, atol=step + 2e-6)
+
+
 def test_integer_encodings_golden_codes(tmp_path):
     """Hand-computed 8-bit codes of constant maps."""
     shape = (16, 16)
@@ -235,6 +256,16 @@ def test_read_map_without_metadata_uses_format_and_arguments(tmp_path):
     np.testing.assert_allclose(sio.read_map(grey, "diffuse", encoding="linear"), 188 / 255, atol=1e-6)
 
 
+def test_read_map_picks_the_map_channels(tmp_path):
+    rgba = random_codes((16, 16, 4))
+    got = sio.read_map(write_oiio(tmp_path / "albedo.png", rgba), "diffuse")
+    np.testing.assert_allclose(got, eotf(rgba[..., :3] / 255), atol=1e-6)
+    rgb = random_codes((16, 16, 3), np.uint16)
+    got = sio.read_map(write_oiio(tmp_path / "rough.tif", rgb), "roughness")
+    assert got.shape == (16, 16, 1)
+    np.testing.assert_allclose(got[..., 0], rgb[..., 0] / 65535, atol=1e-7)
+
+
 def test_metadata_keys_and_values(tmp_path):
     meta = {"model": "m", "Copyright": "me", "other:key": 3, "config": {"tile": 256}, "flag": True}
     for fmt_name in ("png", "tiff", "exr"):
@@ -286,9 +317,12 @@ def _good_file(tmp_path):
     return path, path.read_bytes()
 
 
-@pytest.mark.parametrize("failure", [OSError("disk full"), KeyboardInterrupt()])
+# Exception classes, instantiated per test: a shared instance would keep its traceback, and the
+# OIIO objects of write_map's frame, alive until the interpreter exits.
+@pytest.mark.parametrize("failure", [lambda: OSError("disk full"), KeyboardInterrupt])
 def test_failed_write_keeps_existing_file_and_leaves_no_temp(tmp_path, monkeypatch, failure):
     path, before = _good_file(tmp_path)
+    failure = failure()
 
     def half_write(filename, pixels, spec, writer):
         with open(filename, "wb") as f:
@@ -370,8 +404,9 @@ def test_odd_file_names(tmp_path):
 # --- reading photos ---------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("ext", ["png", "tif"])
-@pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
+@pytest.mark.parametrize("ext, dtype", [("png", np.uint8), ("png", np.uint16), ("tif", np.uint8),
+                                        ("tif", np.uint16), ("bmp", np.uint8), ("tga", np.uint8),
+                                        ("ppm", np.uint8), ("ppm", np.uint16)])
 def test_integer_photos_are_srgb(tmp_path, ext, dtype):
     codes = random_codes((H, W, 3), dtype)
     path = write_oiio(tmp_path / f"p.{ext}", codes)
@@ -628,3 +663,4 @@ def test_read_map_and_metadata_report_bad_files(tmp_path):
     for fn in (lambda p: sio.read_map(p, "diffuse"), sio.read_metadata, sio.read_pixels):
         with pytest.raises(ImageReadError, match="text.png"):
             fn(str(tmp_path / "text.png"))
+
