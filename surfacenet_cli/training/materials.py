@@ -65,6 +65,7 @@ __all__ = [
     "metal_rough_to_diffuse_specular",
     "detect_layout",
     "load_material_folder",
+    "load_named_files",
     "load_material",
     "find_materials",
     "load_materials",
@@ -505,16 +506,50 @@ def _load_pbr(folder: Path) -> MaterialSample:
 
 
 def _load_named(folder: Path, default_normal_convention: str) -> MaterialSample:
+    return load_named_files(_image_files(folder), name=folder.name, normal_convention=default_normal_convention)
+
+
+def load_named_files(
+    files: Sequence[str | Path],
+    *,
+    name: str | None = None,
+    normal_convention: str = "opengl",
+) -> MaterialSample:
+    """Load a material from map files recognised by their names (the ``named`` layout), e.g.
+    ``X_diffuse.png X_normal.png X_roughness.png X_specular.png`` (capture's output) or
+    ``X_Color.jpg X_NormalGL.png X_Roughness.jpg [X_Metalness.jpg]``.
+
+    Args:
+        files: the candidate files (unrecognised names are ignored).
+        name: the material's name (default: the first file's folder name).
+        normal_convention: of ``*_normal`` files whose name does not say GL or DX.
+
+    Raises:
+        DatasetError: a needed map is missing; ImageReadError: a file cannot be read.
+    """
+    files = [Path(f) for f in files]
+    if not files:
+        raise DatasetError("no map files given")
+    folder = files[0].parent
+    name = name if name is not None else folder.name
+    default_normal_convention = normal_convention
     by_role: dict[str, Path] = {}
-    for path in _image_files(folder):
+    for path in files:
         role = _role(path.stem)
         # Prefer PNG/EXR over JPEG when a map comes in several formats.
         if role is not None and (role not in by_role or path.suffix.lower() in (".png", ".exr", ".tif", ".tiff")):
             by_role[role] = path
+    listed = ", ".join(p.name for p in files)
+    if not by_role.keys() & {"basecolor", "diffuse"}:
+        raise DatasetError(f"{folder}: no diffuse / base colour map among {listed}")
+    if not by_role.keys() & {"roughness", "gloss", "packed"}:
+        raise DatasetError(f"{folder}: no roughness / gloss / ORM map among {listed}")
     if "normal" in by_role:
         normal, convention = by_role["normal"], default_normal_convention
-    else:
+    elif "normal_dx" in by_role:
         normal, convention = by_role["normal_dx"], "directx"
+    else:
+        raise DatasetError(f"{folder}: no normal map among {listed}")
     if "diffuse" in by_role and "specular" in by_role:
         # Specular/gloss workflow (also capture's own output): maps are stored as the
         # conventions say (diffuse and specular sRGB-encoded in 8/16-bit files).
@@ -544,7 +579,7 @@ def _load_named(folder: Path, default_normal_convention: str) -> MaterialSample:
             metallic=by_role.get("metallic"),
             packed=by_role.get("packed"),
         )
-    return MaterialSample(name=folder.name, maps=maps, source=str(folder), layout="named")
+    return MaterialSample(name=name, maps=maps, source=str(folder), layout="named")
 
 
 def load_material_folder(

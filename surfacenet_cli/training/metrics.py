@@ -109,14 +109,20 @@ def eval_renders(svbrdf: torch.Tensor, scenes=None) -> torch.Tensor:
     return _render.linear_to_srgb(radiance.float().clamp(0.0, 1.0)).view(b, s, *radiance.shape[1:])
 
 
-def rendering_rmse(pred: torch.Tensor, target: torch.Tensor, scenes=None) -> torch.Tensor:
+def rendering_rmse(pred: torch.Tensor, target: torch.Tensor, scenes=None, *,
+                   target_renders: torch.Tensor | None = None) -> torch.Tensor:
     """RMSE between the evaluation renderings (:func:`eval_renders`) of two materials.
+
+    ``target_renders`` (``(B, S, 3, H, W)``, from :func:`eval_renders`) saves rendering the
+    target again when it is scored against several predictions.
 
     Returns:
         ``(B,)`` float32: the RMSE over the S renderings, pixels and channels together.
     """
     _check_pair(pred, target)
-    diff = eval_renders(pred, scenes) - eval_renders(target, scenes)
+    if target_renders is None:
+        target_renders = eval_renders(target, scenes)
+    diff = eval_renders(pred, scenes) - target_renders
     return (diff**2).mean(dim=(1, 2, 3, 4)).sqrt()
 
 
@@ -180,14 +186,15 @@ def svbrdf_metrics(
     *,
     scenes=None,
     with_msssim: bool = True,
+    target_renders: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
     """Every metric of :data:`METRIC_NAMES` per batch item: ``{name: (B,) float32}``.
 
     Keys: the four map names (RMSE), ``rendering`` (rendering RMSE), and ``msssim_{map}``
-    (left out when ``with_msssim`` is False).
+    (left out when ``with_msssim`` is False). ``target_renders``: see :func:`rendering_rmse`.
     """
     out = map_rmse(pred, target)
-    out["rendering"] = rendering_rmse(pred, target, scenes)
+    out["rendering"] = rendering_rmse(pred, target, scenes, target_renders=target_renders)
     if with_msssim:
         out.update({f"msssim_{name}": value for name, value in map_msssim(pred, target).items()})
     return out

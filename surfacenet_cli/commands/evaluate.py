@@ -1,0 +1,159 @@
+"""``surfacenet eval``: the paper's metrics of a model (or of predicted maps), beside the trivial baseline.
+
+Exit codes: 0 done (and, with ``--bars``, every bar passed); 1 an error, or a bar failed;
+2 usage error. Errors are one line on stderr; skipped materials are ``warning:`` lines.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+import sys
+from pathlib import Path
+
+import click
+
+_LIGHTING_CHOICES = ("flash", "natural", "both")
+
+
+def _write_json_atomically(path: Path, doc: dict) -> None:
+    from ..errors import ImageWriteError
+
+    folder = path.parent if str(path.parent) else Path(".")
+    temp = folder / f".{path.name}.tmp-{secrets.token_hex(4)}"
+    try:
+        with open(temp, "w", encoding="utf-8") as f:
+            json.dump(doc, f, indent=1, sort_keys=False, allow_nan=True)
+            f.write("\n")
+        os.replace(temp, path)
+    except OSError as exc:
+        try:
+            temp.unlink()
+        except OSError:
+            pass
+        raise ImageWriteError(f"{path}: cannot write ({exc.strerror or exc})") from None
+
+
+@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.option("--data", "data", required=True, type=click.Path(path_type=Path),
+              help="Data: with --split, the root holding des19/ and pbr/; else a des19 root (gt/ + input/), "
+                   "a folder of strips or material folders, or one of them.")
+@click.option("--split", "split", type=click.Path(dir_okay=False, path_type=Path),
+              help="Split file (JSON) listing the names of each subset, e.g. configs/split.json.")
+@click.option("--subset", default="validation", show_default=True, help="Subset of the split file.")
+@click.option("--inputs", "inputs", type=click.Path(file_okay=False, path_type=Path),
+              help="Photos paired with --data's strips by name (des19 input/ layout: first square tile).")
+@click.option("--model", "model", type=click.Path(path_type=Path),
+              help="ONNX generator. Default: $SURFACENET_MODEL, else models/surfacenet-compact.onnx.")
+@click.option("--predictions", "predictions", type=click.Path(file_okay=False, path_type=Path),
+              help="Instead of running a model: a folder of predicted maps {name}_{map}.{ext} (capture's output).")
+@click.option("--lighting", type=click.Choice(_LIGHTING_CHOICES), default="flash", show_default=True,
+              help="Photos of rendered materials: flash, natural light, or both (two tables).")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the rendered photos.")
+@click.option("--size", type=click.IntRange(min=16), default=256, show_default=True,
+              help="Side of rendered samples (materials are centre-cropped square and resampled).")
+@click.option("--tile", type=click.IntRange(min=8), default=None, help="Tile side (default: the model's advice).")
+@click.option("--overlap", type=click.IntRange(min=0), default=None, help="Tile overlap (default: the model's).")
+@click.option("--threads", type=click.IntRange(min=0), default=0, show_default=True,
+              help="onnxruntime threads (0: all cores).")
+@click.option("--no-msssim", is_flag=True, help="Skip MS-SSIM (faster).")
+@click.option("--bars", is_flag=True,
+              help="Check the quality bars (flash: every map and rendering RMSE <= 0.6x baseline; "
+                   "natural: every map <= 0.7x baseline); exit 1 if one fails.")
+@click.option("--json-out", "json_out", type=click.Path(dir_okay=False, path_type=Path),
+              help="Write every number (per sample and means) to this JSON file.")
+@click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
+def evaluate(data, split, subset, inputs, model, predictions, lighting, seed, size, tile, overlap, threads,
+             no_msssim, bars, json_out, quiet) -> None:
+    """RMSE per map and of 5 flash renderings, MS-SSIM per map, beside the trivial baseline
+    (flat normal, photo as diffuse, roughness 0.5, specular 0.04).
+
+    \b
+    Examples:
+      surfacenet eval --model models/surfacenet-compact.onnx --split configs/split.json --data ../shared/data
+      surfacenet eval --model m.onnx --data ../shared/data/des19          # gt/ + authors' input/ renders
+      surfacenet eval --model m.onnx --data my_materials/ --lighting natural
+      surfacenet eval --predictions maps/ --data ../shared/data/des19     # compare capture's output
+    """
+    from tqdm import tqdm
+
+    from ..errors import SurfaceNetError
+
+    if model is not None and predictions is not None:
+        raise click.UsageError("give --model or --predictions, not both")
+    if inputs is not None and split is not None:
+        raise click.UsageError("--inputs pairs photos with --data's strips; it does not combine with --split")
+    warnings_seen: list[str] = []
+
+    def warn(message: str) -> None:
+        warnings_seen.append(message)
+        tqdm.write(f"warning: {message}", file=sys.stderr)
+
+    try:
+        from ..training import evaluation as E
+
+        if predictions is not None:
+            source = {"predictions": str(predictions)}
+
+            def predict(sample):
+                return E.load_predictions(predictions, sample.name, sample.photo.shape[:2])
+        else:
+            from ..session import load_generator, resolve_model_path
+
+            model_path, _ = resolve_model_path(model)
+            generator = load_generator(model_path, threads=threads or None)
+            source = {"model": str(model_path), "model_name": generator.name, "model_sha256": generator.sha256}
+
+            def predict(sample):
+                return E.predict_maps(generator, sample.photo, tile=tile, overlap=overlap)
+
+        lightings = ("flash", "natural") if lighting == "both" else (lighting,)
+        reports = []
+        for light in lightings:
+            samples = E.build_eval_set(data, split=split, subset=subset, lighting=light, seed=seed, size=size,
+                                       inputs=inputs, on_skip=warn)
+            show = not quiet and sys.stderr.isatty()
+            with tqdm(total=len(samples), desc=f"eval {light}", unit="material", disable=not show,
+                      file=sys.stderr) as bar:
+                report = E.evaluate(samples, predict, with_msssim=not no_msssim,
+                                    on_sample=lambda done, total: bar.update(done - bar.n))
+            for message in report.skipped:
+                warn(message)
+            reports.append(report)
+
+        results = []
+        for i, report in enumerate(reports):
+            if i:
+                click.echo("")
+            click.echo(E.format_table(report))
+        if bars:
+            click.echo("")
+            for report in reports:
+                for result in E.check_bars(report):
+                    results.append(result)
+                    click.echo(result.line())
+        if json_out is not None:
+            doc = {
+                **source,
+                "data": str(data),
+                "split": None if split is None else str(split),
+                "subset": subset if split is not None else None,
+                "seed": seed,
+                "size": size,
+                "rendering_rmse": "5 flash renderings (centre + 4 quadrants), clipped to [0, 1], sRGB-encoded",
+                "map_rmse": "stored [0, 1] encoding: normal (n + 1) / 2, other maps linear",
+                "results": [r.to_json() for r in reports],
+                "bars": [
+                    {"lighting": r.lighting, "group": r.group, "metric": r.metric, "ratio": r.ratio,
+                     "limit": r.limit, "passed": r.passed}
+                    for r in results
+                ],
+                "warnings": warnings_seen,
+            }
+            _write_json_atomically(json_out, doc)
+    except SurfaceNetError as exc:
+        click.echo(f"error: {exc}", err=True)
+        sys.exit(1)
+    if bars and not all(r.passed for r in results):
+        sys.exit(1)
