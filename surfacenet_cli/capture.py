@@ -398,7 +398,7 @@ def capture_image(
             reason = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
             raise ModelError(f"{generator.path}: inference failed on {entry.source}: "
                              f"{type(exc).__name__}: {reason}") from None
-        selected = raw[:, channels]
+        selected = np.take(raw, channels, axis=1)  # C-contiguous, unlike raw[:, channels]
         selected *= scale4
         selected += offset4
         return selected
