@@ -160,7 +160,7 @@ def test_material_normals_are_derived_from_its_height(one_per_family):
         m = mats[0]
         np.testing.assert_allclose(m.normal, height_to_normal(m.height, m.height_scale), atol=1e-6,
                                    err_msg=family)
-        assert m.normal[..., :2].std() > 1e-3, family  # not flat
+        assert np.abs(m.normal[..., :2]).max() > 0.01, family  # not flat
 
 
 def _seam_ratio(x: np.ndarray, axis: int) -> float:
@@ -248,3 +248,15 @@ def test_cli_synth_rejects_unknown_family(tmp_path):
 
     result = CliRunner().invoke(main, ["synth", "-n", "1", "-o", str(tmp_path), "--family", "cheese"])
     assert result.exit_code == 2 and "bricks" in result.output
+
+
+def test_cli_synth_reports_an_unusable_output_in_one_line(tmp_path):
+    from surfacenet_cli.cli import main
+
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    result = CliRunner().invoke(main, ["synth", "-n", "1", "-o", str(blocker / "out"), "--size", "16",
+                                       "--sheet-rows", "0"])
+    assert result.exit_code == 1
+    assert str(blocker) in result.output and "Traceback" not in result.output
+    assert len(result.output.strip().splitlines()) == 1

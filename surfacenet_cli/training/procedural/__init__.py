@@ -9,6 +9,7 @@ from .families import Layer, mix_layers
 from .material import (
     DEFAULT_MIX_PROBABILITY,
     FAMILIES,
+    GENERATOR_VERSION,
     ROUGHNESS_RANGE,
     FamilySpec,
     Material,
@@ -24,6 +25,7 @@ from .palettes import METALS
 __all__ = [
     "DEFAULT_MIX_PROBABILITY",
     "FAMILIES",
+    "GENERATOR_VERSION",
     "ROUGHNESS_RANGE",
     "METALS",
     "FamilySpec",

@@ -174,7 +174,7 @@ def _cracks(rng: np.random.Generator, size: int, cells: int, width: float) -> np
 
 def bricks(rng: np.random.Generator, size: int) -> Layer:
     """Bricks in running, random or stack bond, with recessed rough mortar and chipped edges."""
-    rows = int(rng.integers(5, 14))
+    rows = int(rng.integers(3, 15))
     cols = max(1, round(rows / rng.uniform(1.8, 3.2)))
     bond = rng.random()
     if bond < 0.6:
@@ -215,7 +215,7 @@ def bricks(rng: np.random.Generator, size: int) -> Layer:
 def tiles(rng: np.random.Generator, size: int) -> Layer:
     """Glazed ceramic tiles (square or subway) with rough grout, cushion edges and slight tilt."""
     subway = rng.random() < 0.35
-    cols = int(rng.choice([2, 3, 4, 4, 6, 8]))
+    cols = int(rng.choice([1, 2, 2, 3, 4, 4, 6, 8]))
     rows = cols * 2 if subway else cols
     offsets = (np.arange(rows) % 2) * 0.5 if subway and rng.random() < 0.7 else np.zeros(rows)
     ids, edge, fu, fv = _brick_grid(rng, size, rows, cols, offsets, 0.0)
@@ -295,7 +295,7 @@ def planks(rng: np.random.Generator, size: int) -> Layer:
 
 def stones(rng: np.random.Generator, size: int) -> Layer:
     """Cobbles (domed) or flagstones (flat, tilted) from warped Voronoi cells, with sandy joints."""
-    cells = int(rng.integers(3, 10))
+    cells = int(rng.integers(2, 11))
     du, dv = _warp_field(rng, size, 0.25 / cells, 4)
     vor = voronoi(rng, size, cells, rng.uniform(0.7, 1.0), du, dv)
     n = cells * cells

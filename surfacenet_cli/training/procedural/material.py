@@ -41,9 +41,13 @@ __all__ = [
     "to_svbrdf_array",
     "to_svbrdf_tensor",
     "DEFAULT_MIX_PROBABILITY",
+    "GENERATOR_VERSION",
     "ROUGHNESS_RANGE",
     "MAX_ALBEDO",
 ]
+
+#: Bumped whenever the same seed starts giving different maps (for caches keyed by seed).
+GENERATOR_VERSION = 1
 
 #: Probability that a material drawn without a family is a mix of two families.
 DEFAULT_MIX_PROBABILITY = 0.25
@@ -209,7 +213,8 @@ def _finish(rng: np.random.Generator, layer: Layer, size: int) -> Layer:
         diffuse = diffuse * (1 - rng.uniform(0.2, 0.45) * wet)[..., None]
         rough = rough + wet * (rng.uniform(0.05, 0.15) - rough)
         spec = spec + wet[..., None] * (0.02 - spec) * (spec < 0.1)  # water film F0 0.02 on dielectrics
-        h = h + wet * (np.quantile(h, 0.3) - h) * (h < np.quantile(h, 0.3))  # flat puddle surfaces
+        level = float(h.min()) + rng.uniform(0.05, 0.35) * relief
+        h = h + wet * np.maximum(level - h, 0.0)  # puddles: water fills the hollows up to a level
     if relief > 0:
         crevice = np.clip((blur(h, 3.0 * size / 256) - h) / (0.3 * relief), 0, 1)
         diffuse = diffuse * (1 - rng.uniform(0.0, 0.35) * crevice)[..., None]
