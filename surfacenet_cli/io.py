@@ -249,10 +249,14 @@ def _native_stderr_silenced(active: bool = True) -> Iterator[None]:
         yield
         return
     with _STDERR_LOCK:
+        saved = None
         try:
-            sys.stderr.flush()
+            if sys.stderr is not None:
+                sys.stderr.flush()
             saved = os.dup(2)
-        except (OSError, ValueError, AttributeError):
+        except (OSError, ValueError):
+            pass
+        if saved is None:  # no stderr to protect
             yield
             return
         try:
@@ -265,7 +269,8 @@ def _native_stderr_silenced(active: bool = True) -> Iterator[None]:
             os.close(saved)
 
 
-def _open(path: str) -> oiio.ImageInput:
+def _open(path: str, limit: int | None = None) -> oiio.ImageInput:
+    """Open ``path`` (header only); ``limit``: the pixel limit in force, for messages."""
     _check_file(path)
     oiio.geterror()  # drop any stale global error so the message below is about this file
     # Straight (unassociated) colour as stored: by default OIIO premultiplies PNG/WebP/TIFF colour
@@ -279,7 +284,9 @@ def _open(path: str) -> oiio.ImageInput:
         claimed = _OIIO_SIZE_LIMIT.search(reason)
         if claimed:  # OIIO's own guard (limits:imagesize_MB) fired on the header
             w, h = claimed.groups()
-            raise ImageReadError(f"{path}: {w}x{h} pixels is over the limit of {max_pixels_limit()} pixels")
+            if limit is not None and int(w) * int(h) > limit:
+                raise ImageReadError(f"{path}: {w}x{h} pixels is over the limit of {limit} pixels")
+            raise ImageReadError(f"{path}: {w}x{h} pixels is over the decoder's memory limit")
         if "could not find a format reader" in reason:
             ext = os.path.splitext(path)[1] or "(no extension)"
             raise ImageReadError(f"{path}: unsupported image format {ext}; convert it to JPEG, PNG, TIFF or EXR")
@@ -370,7 +377,7 @@ def read_image(path: str | os.PathLike, *, max_pixels: int | None = None) -> np.
     """
     p = os.fspath(path)
     limit = max_pixels_limit(max_pixels)
-    inp = _open(p)
+    inp = _open(p, limit)
     try:
         spec = inp.spec()
         w, h = spec.width, spec.height
@@ -378,7 +385,7 @@ def read_image(path: str | os.PathLike, *, max_pixels: int | None = None) -> np.
             raise ImageReadError(f"{p}: volume images ({w}x{h}x{spec.depth}) are not supported")
         if w * h > limit:
             raise ImageReadError(
-                f"{p}: {w}x{h} pixels is over the limit of {limit} pixels (set {MAX_PIXELS_ENV} to raise it)"
+                f"{p}: {w}x{h} pixels is over the limit of {limit} pixels (raise it with --max-pixels or {MAX_PIXELS_ENV})"
             )
         if min(w, h) < MIN_SIDE:
             raise ImageReadError(f"{p}: {w}x{h} pixels is too small; the minimum side is {MIN_SIDE} px")
@@ -560,14 +567,13 @@ def _map_attributes(map_name: str, encoding: str, normal_convention: str,
     return attrs
 
 
-def _colour_space_name(encoding: str) -> str:
-    if encoding == "srgb":
-        return "srgb_rec709_scene"
-    if encoding == "linear_colour":
-        return "lin_rec709_scene"
-    # Normals and roughness are not colours. Labelling them "linear" would make the PNG writer
-    # add a gAMA 1.0 chunk, which browsers and some engines apply to texture data.
-    return "data"
+def _colour_space_name(map_name: str, encoding: str) -> str:
+    """OIIO colour-space name of a map file (PNG: sRGB chunk or none; EXR: colorInteropID)."""
+    if map_spec(map_name).integer_encoding != "srgb":
+        # Normals and roughness are not colours. Labelling them "linear" would make the PNG
+        # writer add a gAMA 1.0 chunk, which browsers and some engines apply to texture data.
+        return "data"
+    return "srgb_rec709_scene" if encoding == "srgb" else "lin_rec709_scene"
 
 
 def _write_pixels(filename: str, pixels: np.ndarray, spec: oiio.ImageSpec, writer: str) -> None:
@@ -654,8 +660,7 @@ def write_map(path: str | os.PathLike, map_name: str, values: np.ndarray, *, fmt
         spec.channelnames = ("Y",)
     if file_format.compression:
         spec.attribute("compression", file_format.compression)
-    colour_encoding = "linear_colour" if encoding == "linear" and map_name in ("diffuse", "specular") else encoding
-    spec.attribute("oiio:ColorSpace", _colour_space_name(colour_encoding))
+    spec.attribute("oiio:ColorSpace", _colour_space_name(map_name, encoding))
     attrs = _map_attributes(map_name, encoding, normal_convention, metadata)
     for key, value in attrs.items():
         spec.attribute(key, value)

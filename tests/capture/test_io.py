@@ -290,6 +290,28 @@ def test_colour_space_attributes(tmp_path):
     assert read_oiio(tmp_path / "d.png")[1].get_string_attribute("oiio:ColorSpace") == "srgb_rec709_scene"
 
 
+def _png_chunks(path):
+    data = open(path, "rb").read()
+    chunks, pos = [], 8
+    while pos < len(data):
+        length, kind = struct.unpack(">I4s", data[pos:pos + 8])
+        chunks.append(kind.decode("latin-1"))
+        pos += 12 + length
+    return chunks
+
+
+def test_png_colour_chunks(tmp_path):
+    """Colour maps say sRGB; data maps carry no gAMA/sRGB/iCCP chunk that a viewer could apply."""
+    for name in MAP_NAMES:
+        sio.write_map(tmp_path / f"{name}.png", name, random_map(name), fmt="png16")
+        chunks = set(_png_chunks(tmp_path / f"{name}.png"))
+        if MAPS[name].integer_encoding == "srgb":
+            assert "sRGB" in chunks
+        else:
+            assert not {"gAMA", "sRGB", "iCCP", "cHRM"} & chunks, chunks
+        assert "tEXt" in chunks or "iTXt" in chunks or "zTXt" in chunks  # the metadata
+
+
 def test_write_rejects_bad_arguments(tmp_path):
     with pytest.raises(ValueError, match="valid formats"):
         sio.write_map(tmp_path / "a.png", "diffuse", random_map("diffuse"), fmt="gif")
