@@ -53,7 +53,7 @@ from .conventions import DEFAULT_NORMAL_CONVENTION, MAP_NAMES, MAPS, output_file
 from .errors import ImageWriteError, InputError, ModelError
 from .io import get_format, is_readable_image, read_image, write_map
 from .session import Generator, finish_maps, output_affine
-from .tiling import plan_tiles, tiled_inference
+from .tiling import TileGrid, plan_tiles, tiled_inference
 
 __all__ = [
     "InputEntry",
@@ -66,6 +66,7 @@ __all__ = [
     "output_paths",
     "find_conflicts",
     "tile_settings",
+    "estimate_maps",
     "capture_image",
 ]
 
@@ -350,6 +351,62 @@ def _write_all(maps: Mapping[str, np.ndarray], targets: Mapping[str, Path], opti
                 temp.unlink()
 
 
+def estimate_maps(
+    generator: Generator,
+    image: np.ndarray,
+    *,
+    maps: Sequence[str] = MAP_NAMES,
+    tile: int | None = None,
+    overlap: int | None = None,
+    batch: int = 1,
+    seamless: bool = False,
+    on_tile: Callable[[int, int], None] | None = None,
+) -> tuple[dict[str, np.ndarray], TileGrid]:
+    """Run the generator over one photo in tiles: the maps, in the conventions.
+
+    Args:
+        generator: a loaded generator.
+        image: ``(H, W, 3)`` float32 linear sRGB (as ``io.read_image`` returns it). It is
+            overwritten (preprocessed in place) to save a photo-sized copy.
+        maps: the maps to estimate (others are not accumulated).
+        tile, overlap: see :func:`tile_settings`.
+        batch: tiles per onnxruntime call.
+        seamless: wrap-around padding (tileable maps).
+        on_tile: progress callback ``on_tile(done, total)``.
+
+    Returns:
+        ``({map: (H, W, C) float32}, grid)``: the maps (views of one channels-first buffer:
+        clipped to range, unit normals) and the tile grid used.
+
+    Raises:
+        ModelError: onnxruntime failed on a tile.
+        InputError: invalid tile settings.
+    """
+    height, width = image.shape[:2]
+    size, lap = tile_settings(generator, tile, overlap)
+    grid = plan_tiles(height, width, tile=size, overlap=lap, multiple_of=generator.contract.input.multiple_of,
+                      seamless=seamless)
+    channels, scale, offset = output_affine(generator.contract, maps)
+    scale4, offset4 = scale[None, :, None, None], offset[None, :, None, None]
+
+    def infer(batch_in: np.ndarray) -> np.ndarray:
+        try:
+            raw = generator.infer(batch_in)
+        except Exception as exc:
+            if not type(exc).__module__.startswith("onnxruntime"):
+                raise
+            reason = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+            raise ModelError(f"{generator.path}: inference failed: {type(exc).__name__}: {reason}") from None
+        selected = np.take(raw, channels, axis=1)  # C-contiguous, unlike raw[:, channels]
+        selected *= scale4
+        selected += offset4
+        return selected
+
+    generator.preprocess(image)
+    stack = tiled_inference(image, grid, infer, out_channels=len(channels), batch=batch, on_tile=on_tile)
+    return finish_maps(stack, maps), grid
+
+
 def capture_image(
     entry: InputEntry,
     generator: Generator,
@@ -383,30 +440,12 @@ def capture_image(
 
     image = read_image(entry.path, max_pixels=options.max_pixels)
     height, width = image.shape[:2]
-    tile, overlap = tile_settings(generator, options.tile, options.overlap)
-    grid = plan_tiles(height, width, tile=tile, overlap=overlap,
-                      multiple_of=generator.contract.input.multiple_of, seamless=options.seamless)
-    channels, scale, offset = output_affine(generator.contract, options.maps)
-    scale4, offset4 = scale[None, :, None, None], offset[None, :, None, None]
-
-    def infer(batch: np.ndarray) -> np.ndarray:
-        try:
-            raw = generator.infer(batch)
-        except Exception as exc:
-            if not type(exc).__module__.startswith("onnxruntime"):
-                raise
-            reason = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-            raise ModelError(f"{generator.path}: inference failed on {entry.source}: "
-                             f"{type(exc).__name__}: {reason}") from None
-        selected = np.take(raw, channels, axis=1)  # C-contiguous, unlike raw[:, channels]
-        selected *= scale4
-        selected += offset4
-        return selected
-
-    generator.preprocess(image)
-    stack = tiled_inference(image, grid, infer, out_channels=len(channels), batch=options.batch, on_tile=on_tile)
+    try:
+        maps, grid = estimate_maps(generator, image, maps=options.maps, tile=options.tile, overlap=options.overlap,
+                                   batch=options.batch, seamless=options.seamless, on_tile=on_tile)
+    except ModelError as exc:
+        raise ModelError(f"{exc} (on {entry.source})") from None
     del image
-    maps = finish_maps(stack, options.maps)
     metadata = {
         "model": generator.name,
         "model_version": generator.contract.version,
@@ -414,7 +453,7 @@ def capture_image(
         "source": entry.path.name,
         "seamless": options.seamless,
         "tile": f"{grid.rows.tile}x{grid.cols.tile}",
-        "overlap": overlap,
+        "overlap": grid.rows.overlap,
         "surfacenet_version": __version__,
     }
     _write_all(maps, targets, options, metadata)
