@@ -1,7 +1,8 @@
 """Colour handling of the capture path: the sRGB transfer function and source colour spaces.
 
 Everything inside surfacenet is linear sRGB (Rec. 709 primaries, D65). Photos arrive encoded in
-some RGB colour space; :func:`to_linear_srgb` decodes them using the registry
+some RGB colour space; :func:`to_linear_srgb` (float values) and :func:`codes_to_linear_srgb`
+(8/16-bit codes, through lookup tables) decode them using the registry
 :data:`SOURCE_COLOURSPACES`, and :func:`colourspace_from_icc` / :func:`colourspace_from_name`
 identify a file's colour space from its ICC profile or its colour-space attribute.
 
