@@ -1,0 +1,105 @@
+"""Training checkpoints: atomic writes, validated reads, RNG state capture.
+
+A checkpoint is one ``torch.save`` dict:
+
+================  ==============================================================================
+key               value
+================  ==============================================================================
+``format``        :data:`CHECKPOINT_FORMAT` (``"surfacenet-checkpoint"``)
+``generator``     generator ``state_dict`` (plain module, no DDP ``module.`` prefix)
+``generator_config``  the dict given to ``networks.build_generator``
+``discriminator`` discriminator ``state_dict`` or ``None`` (L_sup-only runs)
+``discriminator_config``  the dict given to ``networks.build_discriminator`` or ``None``
+``optimizers``    ``{"generator": ..., "discriminator": ...}`` optimizer state dicts
+``schedulers``    the learning-rate schedule (a pure function of the step: ``schedule``,
+                  ``base_lr`` per optimiser, ``total_steps``)
+``step``          optimisation steps done
+``rng``           ``{"python", "numpy", "torch", "cuda", "data"}`` generator states
+``config``        the full training config (see :mod:`surfacenet_cli.training.config`)
+``metrics``       the latest validation metrics (dict, may be empty)
+``best``          the best validation score so far (rendering RMSE) or ``None``
+``data``          summary of the training data (sources, weights, counts)
+``wall_seconds``  training wall time accumulated over all sessions
+================  ==============================================================================
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ..errors import ModelError
+
+__all__ = ["CHECKPOINT_FORMAT", "save_checkpoint", "load_checkpoint", "rng_state", "set_rng_state"]
+
+CHECKPOINT_FORMAT = "surfacenet-checkpoint"
+
+
+def save_checkpoint(state: dict[str, Any], path: str | Path) -> Path:
+    """Write ``state`` to ``path`` atomically: a temp file in the same folder, then ``os.replace``.
+
+    A reader (or a crash) never sees a half-written file; the previous file stays intact until the
+    new one is complete.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = {"format": CHECKPOINT_FORMAT, **state}
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            torch.save(state, handle)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600 files; keep the usual permissions
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def load_checkpoint(path: str | Path, *, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """Read a checkpoint; raises :class:`ModelError` naming the file if it is missing or not one."""
+    path = Path(path)
+    if not path.is_file():
+        raise ModelError(f"{path}: checkpoint not found")
+    try:
+        # The checkpoint holds RNG states (numpy arrays, python tuples) next to tensors.
+        state = torch.load(path, map_location=map_location, weights_only=False)
+    except Exception as exc:  # torch raises many types for corrupt/truncated files
+        raise ModelError(f"{path}: cannot read checkpoint ({type(exc).__name__}: {exc})") from None
+    if not isinstance(state, dict) or "generator" not in state or "generator_config" not in state:
+        raise ModelError(f"{path}: not a surfacenet training checkpoint (no generator weights/config)")
+    return state
+
+
+def rng_state(data_state: Any = None) -> dict[str, Any]:
+    """Snapshot of the python, numpy, torch (CPU) and CUDA generators, plus the data stream's state."""
+    return {
+        "python": random.getstate(),
+        "numpy": np.random.get_state(),
+        "torch": torch.get_rng_state(),
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
+        "data": data_state,
+    }
+
+
+def set_rng_state(state: dict[str, Any]) -> None:
+    """Restore what :func:`rng_state` captured (the data state is the caller's business)."""
+    random.setstate(state["python"])
+    np.random.set_state(state["numpy"])
+    torch.set_rng_state(state["torch"])
+    if state.get("cuda") is not None and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])

@@ -1,0 +1,330 @@
+"""Training configuration: the schema (defaults), named presets, file loading and ``--set`` overrides.
+
+A training config is a plain nested dict (JSON-serialisable, stored in every checkpoint). Every key
+has a default in :data:`DEFAULTS`; a config file or preset only lists what differs. Unknown keys are
+errors that list the valid keys, so a typo never silently falls back to a default.
+
+Schema (``DEFAULTS``)
+---------------------
+=========================  ==================================================================
+key                        meaning
+=========================  ==================================================================
+``name``                   run name (free text, goes into checkpoints and exports)
+``seed``                   master seed; every random draw derives from ``(seed, step, rank)``
+``steps``                  total optimisation steps (the schedule's length)
+``batch_size``             synthetic samples per step *per process* (paper: 6)
+``real_batch_size``        unlabeled real photos per step per process (0 = same as batch_size)
+``crop_size``              square training crop in pixels, multiple of 8 (paper: 256)
+``device``                 ``cpu``, ``cuda``, ``cuda:N`` or ``auto``
+``precision``              ``bf16`` (autocast) or ``fp32``
+``num_threads``            torch intra-op threads, 0 = torch's default
+``deterministic``          ``torch.use_deterministic_algorithms(True)``
+``generator``              dict for ``networks.build_generator``
+``discriminator``          dict for ``networks.build_discriminator`` (``name`` patch|image,
+                           ``with_image``: the discriminator also sees the input photo)
+``loss.alpha``             weight of the adversarial term (paper 0.2)
+``loss.beta``              weight of 1 - MS-SSIM in L_sup (paper 0.84)
+``loss.gan``               ``standard`` (the paper's log loss) or ``lsgan`` (the authors' code)
+``loss.adversarial``       adversarial term on/off (off: L_sup only, no discriminator)
+``loss.real_stream``       adversarial term also on outputs for unlabeled real photos
+``loss.adversarial_start`` step from which the adversarial term is used (L_sup warm start)
+``optimizer.*``            Adam: ``lr`` (paper 4e-5), ``d_lr`` (null = lr), ``betas``,
+                           ``weight_decay``, ``grad_clip`` (0 = off)
+``schedule.*``             ``type`` constant|cosine|step, ``warmup_steps`` (linear from 0),
+                           ``min_lr_ratio`` (cosine floor), ``milestones``/``gamma`` (step)
+``data.root``              folder that relative source paths are resolved against
+``data.split_file``        split JSON (``configs/split.json``); null = no split filtering
+``data.sources``           list of labeled sources ``{type, path, weight, ...}``; types:
+                           ``procedural`` (``pool_size``, ``resolution``, ``refresh_every``,
+                           ``families``, ``cache_dir``),
+                           ``material_folder`` (pbr-style folders), ``deschaintre`` (map strips);
+                           ``split``: the split-file key (``des19``/``pbr``) whose ``train``
+                           names are kept (validation names always dropped)
+``data.real_photos``       list of ``{path, weight}`` photo folders for the unlabeled stream;
+                           the split file's ``real_holdout`` photos are left out
+``data.scenes``            keyword arguments of ``render.sample_scenes`` (e.g. natural_fraction)
+``data.augment``           ``flip`` / ``rotate``: random flips and 90° turns of the material;
+                           ``scale_range``: window side / crop side, log-uniform (zoom)
+``data.num_workers``       loader worker processes (0: in-process; best on a few CPU cores)
+``validation.*``           ``every`` (0 = off), ``datasets`` (split keys to validate on),
+                           ``size`` (square size of validation inputs), ``max_items``,
+                           ``snapshot_items`` (rows of the contact sheet), ``batch_size``
+``checkpoint.every``       steps between ``last.pt`` rewrites
+``checkpoint.keep_best``   also keep ``best.pt`` (lowest validation rendering RMSE)
+``log_every``              steps between ``metrics.jsonl`` lines
+=========================  ==================================================================
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+from ..errors import InputError
+
+__all__ = [
+    "DEFAULTS",
+    "PRESETS",
+    "preset",
+    "load_config",
+    "merge",
+    "apply_overrides",
+    "parse_override",
+    "validate",
+]
+
+#: Dicts passed on to other modules as keyword arguments: any key may be added (they check them).
+_FREE_KEYS = {"generator", "discriminator", "data.scenes"}
+
+DEFAULTS: dict[str, Any] = {
+    "name": "surfacenet",
+    "seed": 0,
+    "steps": 250_000,
+    "batch_size": 6,
+    "real_batch_size": 0,
+    "crop_size": 256,
+    "device": "auto",
+    "precision": "bf16",
+    "num_threads": 0,
+    "deterministic": False,
+    "generator": {"name": "paper"},
+    "discriminator": {"name": "patch", "with_image": False},
+    "loss": {
+        "alpha": 0.2,
+        "beta": 0.84,
+        "gan": "standard",
+        "adversarial": True,
+        "real_stream": True,
+        "adversarial_start": 0,
+    },
+    "optimizer": {"lr": 4e-5, "d_lr": None, "betas": [0.9, 0.999], "weight_decay": 0.0, "grad_clip": 0.0},
+    "schedule": {"type": "constant", "warmup_steps": 0, "min_lr_ratio": 0.0, "milestones": [], "gamma": 0.1},
+    "data": {
+        "root": "../shared/data",
+        "split_file": "configs/split.json",
+        "sources": [
+            {"type": "procedural", "weight": 1.0, "pool_size": 64, "resolution": 384, "refresh_every": 1},
+            {"type": "material_folder", "path": "pbr", "weight": 0.5, "split": "pbr"},
+            {"type": "deschaintre", "path": "des19/gt", "weight": 0.5, "split": "des19"},
+        ],
+        "real_photos": [{"path": "real", "weight": 1.0}],
+        "scenes": {},
+        "augment": {"flip": True, "rotate": True, "scale_range": [1.0, 1.0]},
+        "num_workers": 0,
+    },
+    "validation": {
+        "every": 1000,
+        "datasets": ["des19", "pbr"],
+        "size": 256,
+        "max_items": 0,
+        "snapshot_items": 4,
+        "batch_size": 4,
+    },
+    "checkpoint": {"every": 250, "keep_best": True},
+    "log_every": 10,
+}
+
+#: A generator of a few thousand parameters for tests and smoke runs.
+_TINY_GENERATOR = {
+    "name": "compact", "layers": [1, 1, 1, 1], "widths": [8, 8, 16, 16], "stem": 8,
+    "aspp_channels": 16, "aspp_rates": [2, 4, 6], "decoder_channels": [16, 8, 8],
+}
+
+#: Named presets: overrides of :data:`DEFAULTS` (``configs/<name>.json`` hold them fully resolved).
+PRESETS: dict[str, dict[str, Any]] = {
+    # The paper: ResNet-101 generator, batch 6, 256² crops, Adam 4e-5, alpha 0.2, log GAN.
+    "paper": {"name": "paper", "generator": {"name": "paper"}},
+    # The authors' released variant: ResNet-50, LSGAN, alpha 0.015, no real-photo stream.
+    "authors-code": {
+        "name": "authors-code",
+        "generator": {"name": "resnet50"},
+        "loss": {"gan": "lsgan", "alpha": 0.015, "real_stream": False},
+    },
+    # The compact default trained on 2 CPU cores: short warm-up, cosine decay, 192² crops, higher lr
+    # (Adam at 4e-5 needs the paper's 250 k steps; a few thousand steps need a larger step size).
+    "compact-cpu": {
+        "name": "compact-cpu",
+        "steps": 6000,
+        "batch_size": 6,
+        "crop_size": 192,
+        "device": "cpu",
+        "generator": {"name": "compact"},
+        "optimizer": {"lr": 2e-4},
+        "schedule": {"type": "cosine", "warmup_steps": 200, "min_lr_ratio": 0.05},
+        "loss": {"adversarial_start": 500},
+        "data": {
+            "sources": [
+                {"type": "procedural", "weight": 1.0, "pool_size": 48, "resolution": 256, "refresh_every": 2},
+                {"type": "material_folder", "path": "pbr", "weight": 0.6, "split": "pbr"},
+                {"type": "deschaintre", "path": "des19/gt", "weight": 0.4, "split": "des19"},
+            ],
+            "scenes": {"natural_fraction": 0.3},
+        },
+        "validation": {"every": 500},
+        "checkpoint": {"every": 100},
+    },
+    # Seconds-long runs for tests and smoke checks: procedural data only, tiny generator, 64² crops.
+    "tiny-test": {
+        "name": "tiny-test",
+        "steps": 30,
+        "batch_size": 2,
+        "crop_size": 64,
+        "device": "cpu",
+        "precision": "fp32",
+        "generator": _TINY_GENERATOR,
+        "discriminator": {"name": "patch", "base": 8},
+        "optimizer": {"lr": 1e-3},
+        "data": {
+            "split_file": None,
+            "sources": [{"type": "procedural", "weight": 1.0, "pool_size": 4, "resolution": 64, "refresh_every": 4}],
+            "real_photos": [],
+        },
+        "validation": {"every": 0, "datasets": []},
+        "checkpoint": {"every": 10},
+        "log_every": 1,
+    },
+}
+
+
+def merge(base: Mapping[str, Any], update: Mapping[str, Any], _prefix: str = "") -> dict[str, Any]:
+    """Deep-merge ``update`` into a copy of ``base``; dicts merge, everything else replaces.
+
+    Raises :class:`InputError` for a key of ``update`` that ``base`` does not have (naming the valid
+    keys), except under the free-form dicts (generator, discriminator, data.scenes), which take any.
+    """
+    out = copy.deepcopy(dict(base))
+    for key, value in update.items():
+        path = f"{_prefix}{key}"
+        if key not in out:
+            if _prefix.rstrip(".") in _FREE_KEYS:
+                out[key] = copy.deepcopy(value)
+                continue
+            valid = ", ".join(f"{_prefix}{k}" for k in sorted(out))
+            raise InputError(f"unknown config key {path!r}; valid keys here: {valid}")
+        if isinstance(out[key], dict) and isinstance(value, Mapping):
+            out[key] = merge(out[key], value, f"{path}.")
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """Parse one ``--set key.sub=value``; the value is JSON if it parses, else a plain string."""
+    if "=" not in text:
+        raise InputError(f"--set expects key=value, got {text!r}")
+    key, raw = text.split("=", 1)
+    key = key.strip()
+    if not key:
+        raise InputError(f"--set expects key=value, got {text!r}")
+    try:
+        value = json.loads(raw)
+    except json.JSONDecodeError:
+        value = raw
+    return key.split("."), value
+
+
+def apply_overrides(config: Mapping[str, Any], overrides: Iterable[str]) -> dict[str, Any]:
+    """Apply ``key.sub=value`` overrides (see :func:`parse_override`) through :func:`merge`."""
+    out = dict(config)
+    for text in overrides:
+        keys, value = parse_override(text)
+        nested: Any = value
+        for key in reversed(keys):
+            nested = {key: nested}
+        out = merge(out, nested)
+    return out
+
+
+_CHOICES = {
+    "precision": ("bf16", "fp32"),
+    "loss.gan": ("standard", "lsgan"),
+    "schedule.type": ("constant", "cosine", "step"),
+    "discriminator.name": ("patch", "image"),
+}
+_SOURCE_TYPES = ("procedural", "material_folder", "deschaintre")
+
+
+def _get(config: Mapping[str, Any], dotted: str) -> Any:
+    value: Any = config
+    for key in dotted.split("."):
+        value = value[key]
+    return value
+
+
+def validate(config: Mapping[str, Any]) -> dict[str, Any]:
+    """Check values (ranges, choices, source types); returns the config, raises :class:`InputError`."""
+    for key, choices in _CHOICES.items():
+        if _get(config, key) not in choices:
+            raise InputError(f"config {key} must be one of {', '.join(choices)}; got {_get(config, key)!r}")
+    for key in ("steps", "batch_size", "crop_size"):
+        if not isinstance(config[key], int) or config[key] < 1:
+            raise InputError(f"config {key} must be a positive integer; got {config[key]!r}")
+    if config["crop_size"] % 8:
+        raise InputError(f"config crop_size must be a multiple of 8; got {config['crop_size']}")
+    if config["optimizer"]["lr"] <= 0:
+        raise InputError(f"config optimizer.lr must be > 0; got {config['optimizer']['lr']}")
+    sources = config["data"]["sources"]
+    if not isinstance(sources, list) or not sources:
+        raise InputError("config data.sources must be a non-empty list of {type, path, weight}")
+    for i, source in enumerate(sources):
+        if not isinstance(source, Mapping) or source.get("type") not in _SOURCE_TYPES:
+            raise InputError(
+                f"config data.sources[{i}] needs a type among {', '.join(_SOURCE_TYPES)}; got {source!r}"
+            )
+        if float(source.get("weight", 1.0)) < 0:
+            raise InputError(f"config data.sources[{i}] weight must be >= 0")
+        if source["type"] != "procedural" and not source.get("path"):
+            raise InputError(f"config data.sources[{i}] ({source['type']}) needs a path")
+    if sum(float(s.get("weight", 1.0)) for s in sources) <= 0:
+        raise InputError("config data.sources weights sum to 0")
+    for i, folder in enumerate(config["data"]["real_photos"]):
+        if not isinstance(folder, Mapping) or not folder.get("path"):
+            raise InputError(f"config data.real_photos[{i}] must be {{path, weight}}; got {folder!r}")
+    return dict(config)
+
+
+def preset(name: str) -> dict[str, Any]:
+    """The fully resolved preset ``name``; raises :class:`InputError` listing the presets."""
+    if name not in PRESETS:
+        raise InputError(f"unknown preset {name!r}; valid presets: {', '.join(sorted(PRESETS))}")
+    return validate(merge(DEFAULTS, PRESETS[name]))
+
+
+def load_config(
+    path: str | Path | None = None,
+    *,
+    preset_name: str | None = None,
+    overrides: Iterable[str] = (),
+) -> dict[str, Any]:
+    """Resolve a training config: defaults <- preset or JSON file <- ``--set`` overrides.
+
+    A JSON file may name a base preset with a top-level ``"preset"`` key and list only changes.
+    """
+    if path is not None and preset_name is not None:
+        raise InputError("give either a config file or a preset, not both")
+    config: dict[str, Any] = merge(DEFAULTS, {})
+    if preset_name is not None:
+        config = preset(preset_name)
+    elif path is not None:
+        path = Path(path)
+        try:
+            doc = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise InputError(f"{path}: config file not found") from None
+        except (OSError, UnicodeDecodeError) as exc:
+            raise InputError(f"{path}: cannot read config file ({exc})") from None
+        except json.JSONDecodeError as exc:
+            raise InputError(f"{path}: not valid JSON ({exc})") from None
+        if not isinstance(doc, dict):
+            raise InputError(f"{path}: a config file must hold a JSON object")
+        base = doc.pop("preset", None)
+        if base is not None:
+            config = preset(str(base))
+        try:
+            config = merge(config, doc)
+        except InputError as exc:
+            raise InputError(f"{path}: {exc}") from None
+    return validate(apply_overrides(config, overrides))

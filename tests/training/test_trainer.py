@@ -1,0 +1,458 @@
+"""The training loop: learning, the adversarial and real-photo terms, resume equivalence, Ctrl-C,
+checkpoints, configs and `surfacenet train`.
+
+Runs on tiny generators (the ``tiny-test`` preset: a few thousand parameters, 64² crops, batch 2)
+and tiny data written to tmp_path; nothing here reads ../shared.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import OpenImageIO as oiio
+import pytest
+import torch
+
+from surfacenet_cli.errors import InputError, ModelError
+from surfacenet_cli.training import config as tc
+from surfacenet_cli.training.checkpoint import load_checkpoint, save_checkpoint
+from surfacenet_cli.training.trainer import ProceduralPool, Trainer, derive_seed, lr_factor
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+# ------------------------------------------------------------------------------ helpers
+
+
+def write_png(path: Path, values: np.ndarray) -> None:
+    values = np.atleast_3d(values)
+    codes = np.round(np.clip(values, 0, 1) * 255).astype(np.uint8)
+    spec = oiio.ImageSpec(codes.shape[1], codes.shape[0], codes.shape[2], "uint8")
+    out = oiio.ImageOutput.create(str(path))
+    assert out is not None and out.open(str(path), spec) and out.write_image(codes)
+    out.close()
+
+
+def make_data(root: Path, size: int = 64) -> Path:
+    """A tiny data root: 3 pbr-style material folders, 2 Deschaintre strips (+1 input strip with an
+    authors' render), 3 real photos and a split file. Returns the split file."""
+    rng = np.random.default_rng(0)
+    for i in range(3):
+        folder = root / "pbr" / f"mat{i}"
+        folder.mkdir(parents=True)
+        write_png(folder / "basecolor.png", rng.uniform(0.1, 0.9, (size, size, 3)))
+        n = np.concatenate([rng.uniform(-0.3, 0.3, (size, size, 2)), np.ones((size, size, 1))], -1)
+        write_png(folder / "normal.png", (n / np.linalg.norm(n, axis=-1, keepdims=True) + 1) / 2)
+        write_png(folder / "roughness.png", rng.uniform(0.2, 0.9, (size, size, 1)))
+    for sub, tiles, names in (("gt", 4, ("s0", "s1")), ("input", 5, ("s1",))):
+        (root / "des19" / sub).mkdir(parents=True)
+        for name in names:
+            strip = rng.uniform(0.05, 0.95, (size, size * tiles, 3))
+            strip[:, (tiles - 4) * size : (tiles - 3) * size] = (0.5, 0.5, 1.0)  # flat normal tile
+            write_png(root / "des19" / sub / f"{name}.png", strip)
+    (root / "real" / "a").mkdir(parents=True)
+    for i in range(3):
+        write_png(root / "real" / "a" / f"photo{i}.png", rng.uniform(0, 1, (size + 16 * i, size + 8, 3)))
+    split = {"validation": {"des19": ["s1"], "pbr": ["mat2"]},
+             "train": {"des19": ["s0"], "pbr": ["mat0", "mat1"]},
+             "real_holdout": ["a/photo2.png"]}
+    (root / "split.json").write_text(json.dumps(split))
+    return root / "split.json"
+
+
+def tiny(**changes) -> dict:
+    """The tiny-test preset (procedural only, no real photos, no validation) with changes."""
+    cfg = tc.preset("tiny-test")
+    return tc.merge(cfg, changes)
+
+
+def with_data(root: Path, **changes) -> dict:
+    split = make_data(root)
+    data = {
+        "root": str(root),
+        "split_file": str(split),
+        "sources": [
+            {"type": "procedural", "weight": 1.0, "pool_size": 2, "resolution": 64, "refresh_every": 2},
+            {"type": "material_folder", "path": "pbr", "weight": 1.0, "split": "pbr"},
+            {"type": "deschaintre", "path": "des19/gt", "weight": 1.0, "split": "des19"},
+        ],
+        "real_photos": [{"path": "real", "weight": 1.0}],
+    }
+    return tiny(data=data, **changes)
+
+
+def weights(trainer: Trainer) -> dict[str, torch.Tensor]:
+    out = {f"g.{k}": v.detach().clone() for k, v in trainer.generator.state_dict().items()}
+    if trainer.discriminator is not None:
+        out.update({f"d.{k}": v.detach().clone() for k, v in trainer.discriminator.state_dict().items()})
+    return out
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+# ------------------------------------------------------------------------------ learning
+
+
+def test_thirty_steps_lower_l_sup_on_a_fixed_batch(tmp_path):
+    cfg = tiny(steps=30, loss={"adversarial": False})
+    trainer = Trainer(cfg, tmp_path / "run")
+    fixed = trainer.data.batch(10**6, 4, 0)  # a batch the run never draws
+
+    def l_sup() -> float:
+        from surfacenet_cli.training.losses import supervised_loss
+
+        with torch.no_grad():
+            trainer.generator.train()  # batch statistics: what the steps optimised
+            pred = trainer.forward(fixed, adversarial=False)["pred"]
+            return float(supervised_loss(pred, fixed.svbrdf)[0])
+
+    before = l_sup()
+    result = trainer.run()
+    after = l_sup()
+    assert result.step == 30 and not result.interrupted
+    # L_sup starts near 3 (four maps, L1 + 0.84 (1 - MS-SSIM) each); 30 Adam steps at 1e-3 must
+    # take a real bite out of it, not a fluctuation.
+    assert after < 0.85 * before, (before, after)
+    lines = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in lines] == list(range(1, 31))
+    assert all({"sup", "lr", "seconds", "total"} <= set(r) for r in lines)
+
+
+def _grad_norm(module: torch.nn.Module) -> float:
+    return float(sum(p.grad.abs().sum() for p in module.parameters() if p.grad is not None))
+
+
+def test_adversarial_and_real_photo_terms_reach_the_generator(tmp_path):
+    cfg = with_data(tmp_path / "data")
+    trainer = Trainer(cfg, tmp_path / "run")
+    batch = trainer.data.batch(0, 2, 2)
+    assert batch.real is not None and batch.real.shape == (2, 3, 64, 64)
+    trainer.generator.train()
+    fwd = trainer.forward(batch)
+    assert fwd["pred_real"] is not None and fwd["pred_real"].shape == (2, 10, 64, 64)
+    l_sup, terms = trainer.generator_terms(batch, fwd)
+    assert {"adv_syn", "adv_real"} <= set(terms)
+    norms = {}
+    for name, term in (("sup", l_sup), ("adv_syn", terms["adv_syn"]), ("adv_real", terms["adv_real"])):
+        trainer.generator.zero_grad(set_to_none=True)
+        trainer.discriminator.zero_grad(set_to_none=True)
+        term.backward(retain_graph=True)
+        norms[name] = _grad_norm(trainer.generator)
+        # The G step never trains D.
+        assert _grad_norm(trainer.discriminator) == 0.0
+    assert all(v > 0 for v in norms.values()), norms
+
+    # The real-photo term depends on the real photos only through G's outputs for them:
+    # its gradient w.r.t. those outputs is non-zero, w.r.t. the synthetic outputs zero.
+    pred = fwd["pred"].detach().requires_grad_(True)
+    pred_real = fwd["pred_real"].detach().requires_grad_(True)
+    _, t2 = trainer.generator_terms(batch, {**fwd, "pred": pred, "pred_real": pred_real})
+    g_syn, g_real = torch.autograd.grad(t2["adv_real"], [pred, pred_real], allow_unused=True)
+    assert g_syn is None or float(g_syn.abs().sum()) == 0.0
+    assert float(g_real.abs().sum()) > 0.0
+
+
+def test_discriminator_step_separates_ground_truth_from_outputs(tmp_path):
+    cfg = tiny(optimizer={"lr": 2e-3})
+    trainer = Trainer(cfg, tmp_path / "run")
+    batch = trainer.data.batch(0, 2, 0)
+    with torch.no_grad():
+        fwd = trainer.forward(batch)
+    for _ in range(15):
+        trainer.opt_d.zero_grad(set_to_none=True)
+        trainer.discriminator_loss(batch, fwd).backward()
+        trainer.opt_d.step()
+    trainer.discriminator.eval()
+    with torch.no_grad():
+        real = trainer.discriminator(batch.svbrdf, fwd["x_syn"]).mean()
+        fake = trainer.discriminator(fwd["pred"], fwd["x_syn"]).mean()
+    assert float(real) > float(fake) + 0.5
+
+
+def test_real_stream_off_and_adversarial_off(tmp_path):
+    cfg = with_data(tmp_path / "data", loss={"real_stream": False})
+    trainer = Trainer(cfg, tmp_path / "a")
+    assert trainer.data.photos is None
+    losses = trainer.train_step(trainer.data.batch(0, 2, 2))
+    assert "adv_syn" in losses and "adv_real" not in losses
+    off = Trainer(tiny(loss={"adversarial": False}), tmp_path / "b")
+    assert off.discriminator is None and off.opt_d is None
+    losses = off.train_step(off.data.batch(0, 2, 2))
+    assert "adv" not in losses and "d" not in losses and losses["total"] == losses["sup"]
+
+
+def test_adversarial_start_delays_the_adversarial_term(tmp_path):
+    trainer = Trainer(tiny(loss={"adversarial_start": 2}), tmp_path / "run")
+    d0 = weights(trainer)
+    trainer.run(stop_at=2)
+    after = weights(trainer)
+    assert all(torch.equal(d0[k], after[k]) for k in d0 if k.startswith("d."))
+    trainer.run(stop_at=3)
+    assert any(not torch.equal(after[k], v) for k, v in weights(trainer).items() if k.startswith("d."))
+
+
+# ------------------------------------------------------------------------------ determinism
+
+
+def test_resume_gives_the_same_weights_as_an_uninterrupted_run(tmp_path):
+    torch.use_deterministic_algorithms(True)
+    try:
+        cfg = with_data(tmp_path / "data", steps=6, deterministic=True,
+                        schedule={"type": "cosine", "warmup_steps": 2},
+                        checkpoint={"every": 100})
+        straight = Trainer(cfg, tmp_path / "straight")
+        straight.run()
+        a = weights(straight)
+
+        first = Trainer(cfg, tmp_path / "split")
+        result = first.run(stop_at=3)
+        assert result.step == 3 and result.checkpoint == tmp_path / "split" / "last.pt"
+        del first
+        second = Trainer(cfg, tmp_path / "split", resume=tmp_path / "split" / "last.pt")
+        assert second.step == 3
+        second.run()
+        b = weights(second)
+    finally:
+        torch.use_deterministic_algorithms(False)
+    assert a.keys() == b.keys()
+    diff = {k: float((a[k].double() - b[k].double()).abs().max()) for k in a if not torch.equal(a[k], b[k])}
+    assert not diff, diff
+    # The interrupted run's log has every step once.
+    steps = [json.loads(x)["step"] for x in (tmp_path / "split" / "metrics.jsonl").read_text().splitlines()]
+    assert steps == list(range(1, 7))
+
+
+def test_procedural_pool_is_a_function_of_the_step():
+    kwargs = {"pool_size": 3, "resolution": 32, "refresh_every": 2, "crop_size": 32}
+    walked = ProceduralPool(7, 0, **kwargs)
+    for step in range(0, 14):
+        walked.advance(step)
+    jumped = ProceduralPool(7, 0, **kwargs)
+    jumped.advance(13)
+    assert walked.names == jumped.names
+    assert all(torch.equal(a, b) for a, b in zip(walked.slots, jumped.slots, strict=True))
+    # 13 // 2 = 6 refresh events over 3 slots: every slot was made at generation 2.
+    assert jumped.generations == [2, 2, 2]
+    assert walked.generated == 3 + 6 and jumped.generated == 3
+    other_rank = ProceduralPool(7, 1, **kwargs)
+    other_rank.advance(13)
+    assert set(other_rank.names).isdisjoint(jumped.names)
+
+
+def test_data_stream_is_a_function_of_seed_step_and_rank(tmp_path):
+    cfg = with_data(tmp_path / "data")
+    a = Trainer(cfg, tmp_path / "a").data
+    b = Trainer(cfg, tmp_path / "b").data
+    x, y = a.batch(5, 2, 2), b.batch(5, 2, 2)
+    assert torch.equal(x.svbrdf, y.svbrdf) and torch.equal(x.image, y.image) and torch.equal(x.real, y.real)
+    assert not torch.equal(a.batch(6, 2, 2).image, x.image)
+    assert derive_seed(0, 5, 0, "data") != derive_seed(0, 5, 1, "data")
+
+
+def test_split_keeps_validation_and_holdout_out_of_training(tmp_path):
+    cfg = with_data(tmp_path / "data")
+    data = Trainer(cfg, tmp_path / "run").data
+    names = {tuple(sorted(s.names)) for s in data.sources if not isinstance(s, ProceduralPool)}
+    assert names == {("mat0", "mat1"), ("s0",)}
+    assert sorted(data.photos.names) == ["photo0", "photo1"]
+
+
+# ------------------------------------------------------------------------------ schedule
+
+
+def test_lr_schedule_values():
+    warm = {"type": "cosine", "warmup_steps": 4, "min_lr_ratio": 0.1}
+    assert [lr_factor(s, warm, 14) for s in range(4)] == [0.25, 0.5, 0.75, 1.0]
+    assert lr_factor(4, warm, 14) == pytest.approx(1.0)
+    assert lr_factor(9, warm, 14) == pytest.approx(0.1 + 0.9 * 0.5)  # half-way through the cosine
+    assert lr_factor(14, warm, 14) == pytest.approx(0.1)
+    step = {"type": "step", "milestones": [3, 6], "gamma": 0.5}
+    assert [lr_factor(s, step, 10) for s in (0, 2, 3, 5, 6, 9)] == [1, 1, 0.5, 0.5, 0.25, 0.25]
+    assert lr_factor(100, {"type": "constant"}, 10) == 1.0
+
+
+def test_learning_rate_follows_the_schedule_in_a_run(tmp_path):
+    cfg = tiny(steps=4, schedule={"type": "cosine", "warmup_steps": 2, "min_lr_ratio": 0.0},
+               optimizer={"lr": 1e-3})
+    Trainer(cfg, tmp_path / "run").run()
+    lrs = [json.loads(x)["lr"] for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    # Warm-up 1/2, 2/2 of the base rate, then the cosine from 1 at step 2 towards 0 at step 4.
+    assert lrs == pytest.approx([5e-4, 1e-3, 1e-3, 1e-3 * 0.5 * (1 + np.cos(np.pi * 0.5))], abs=1e-12)
+
+
+# ------------------------------------------------------------------------------ checkpoints
+
+
+def test_checkpoint_contents_and_init_from(tmp_path):
+    from surfacenet_cli.training.networks import build_generator
+
+    trainer = Trainer(tiny(steps=2), tmp_path / "run")
+    trainer.run()
+    state = load_checkpoint(tmp_path / "run" / "last.pt")
+    assert {"generator", "generator_config", "discriminator", "optimizers", "schedulers", "step", "rng",
+            "config", "metrics"} <= set(state)
+    assert state["step"] == 2 and set(state["optimizers"]) == {"generator", "discriminator"}
+    assert {"python", "numpy", "torch", "cuda", "data"} <= set(state["rng"])
+    g = build_generator(state["generator_config"])
+    g.load_state_dict(state["generator"])  # the config alone rebuilds the architecture
+    assert not list(tmp_path.glob("run/.*tmp"))  # no temp files left behind
+    # --init-from: generator weights only; step, optimisers and D start fresh.
+    fresh = Trainer(tiny(steps=2, seed=5), tmp_path / "other", init_from=tmp_path / "run" / "last.pt")
+    assert fresh.step == 0
+    for k, v in fresh.generator.state_dict().items():
+        assert torch.equal(v, state["generator"][k]), k
+    assert not fresh.opt_g.state
+    with pytest.raises(ModelError, match="do not fit"):
+        Trainer(tiny(generator={"stem": 16}), tmp_path / "x", init_from=tmp_path / "run" / "last.pt")
+
+
+def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
+    path = tmp_path / "last.pt"
+    save_checkpoint({"generator": {}, "generator_config": {}, "step": 1}, path)
+
+    def boom(*args, **kwargs):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(torch, "save", boom)
+    with pytest.raises(OSError):
+        save_checkpoint({"generator": {}, "generator_config": {}, "step": 2}, path)
+    assert load_checkpoint(path)["step"] == 1  # the old file is intact
+    assert [p.name for p in tmp_path.iterdir()] == ["last.pt"]
+
+
+def test_bad_checkpoints_give_one_line_errors(tmp_path):
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ModelError, match="junk.pt: cannot read checkpoint"):
+        load_checkpoint(tmp_path / "junk.pt")
+    with pytest.raises(ModelError, match="not found"):
+        load_checkpoint(tmp_path / "missing.pt")
+
+
+# ------------------------------------------------------------------------------ validation
+
+
+def test_validation_metrics_and_contact_sheet(tmp_path):
+    cfg = with_data(tmp_path / "data", steps=2, validation={"every": 2, "datasets": ["des19", "pbr"], "size": 64,
+                                                            "snapshot_items": 2})
+    trainer = Trainer(cfg, tmp_path / "run")
+    assert trainer.validation.names == ["des19/s1", "pbr/mat2"]
+    trainer.run()
+    metrics = load_checkpoint(tmp_path / "run" / "last.pt")["metrics"]
+    assert set(metrics) == {"all", "des19", "pbr", "score"}
+    for key in ("diffuse", "normal", "roughness", "specular", "rendering"):
+        assert 0.0 < metrics["all"][key] < 1.0
+    assert metrics["score"] == metrics["all"]["rendering"]
+    assert (tmp_path / "run" / "best.pt").is_file()
+    sheet = oiio.ImageInput.open(str(tmp_path / "run" / "snapshots" / "step_0000002.png"))
+    spec = sheet.spec()
+    sheet.close()
+    assert (spec.width, spec.height) == (9 * 64, 2 * 64)  # input | 4 predicted | 4 true, per item
+    record = json.loads((tmp_path / "run" / "metrics.jsonl").read_text().splitlines()[-1])
+    assert record["validation"]["score"] == metrics["score"]
+
+
+# ------------------------------------------------------------------------------ configs
+
+
+def test_presets_resolve_and_match_the_config_files():
+    for name in tc.PRESETS:
+        resolved = tc.preset(name)
+        assert resolved["name"] == name
+        path = REPO / "configs" / f"{name}.json"
+        assert path.is_file(), f"configs/{name}.json missing"
+        assert json.loads(path.read_text()) == resolved, f"configs/{name}.json differs from preset {name}"
+        assert tc.load_config(path) == resolved
+    paper = tc.preset("paper")
+    assert (paper["batch_size"], paper["crop_size"], paper["optimizer"]["lr"]) == (6, 256, 4e-5)
+    assert (paper["loss"]["alpha"], paper["loss"]["beta"], paper["loss"]["gan"]) == (0.2, 0.84, "standard")
+    assert paper["loss"]["real_stream"] and paper["generator"]["name"] == "paper"
+
+
+def test_config_errors_and_overrides(tmp_path):
+    with pytest.raises(InputError, match=r"unknown config key 'loss.alpah'.*loss.alpha"):
+        tc.load_config(preset_name="tiny-test", overrides=["loss.alpah=0.1"])
+    with pytest.raises(InputError, match="unknown preset 'nope'; valid presets: .*paper"):
+        tc.preset("nope")
+    with pytest.raises(InputError, match="loss.gan must be one of standard, lsgan"):
+        tc.load_config(preset_name="tiny-test", overrides=["loss.gan=wgan"])
+    with pytest.raises(InputError, match="crop_size must be a multiple of 8"):
+        tc.load_config(preset_name="tiny-test", overrides=["crop_size=60"])
+    cfg = tc.load_config(preset_name="tiny-test", overrides=["loss.alpha=0.5", "name=abc", "generator.stem=4",
+                                                             'data.sources=[{"type": "procedural"}]'])
+    assert cfg["loss"]["alpha"] == 0.5 and cfg["name"] == "abc" and cfg["generator"]["stem"] == 4
+    assert cfg["generator"]["name"] == "compact" and cfg["data"]["sources"] == [{"type": "procedural"}]
+    (tmp_path / "c.json").write_text(json.dumps({"preset": "tiny-test", "steps": 7}))
+    assert tc.load_config(tmp_path / "c.json")["steps"] == 7
+    (tmp_path / "bad.json").write_text("{")
+    with pytest.raises(InputError, match="bad.json: not valid JSON"):
+        tc.load_config(tmp_path / "bad.json")
+
+
+# ------------------------------------------------------------------------------ CLI
+
+
+def _cli(*args: str, **kwargs) -> subprocess.CompletedProcess:
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    return subprocess.run([sys.executable, "-m", "surfacenet_cli", "train", *args], capture_output=True,
+                          text=True, env=env, cwd=kwargs.get("cwd", REPO), timeout=120)
+
+
+def test_cli_trains_and_writes_a_checkpoint_export_can_read(tmp_path):
+    from click.testing import CliRunner
+
+    from surfacenet_cli.cli import main
+
+    runner = CliRunner()
+    out = tmp_path / "run"
+    result = runner.invoke(main, ["train", "--preset", "tiny-test", "--steps", "3", "--out", str(out), "-q"])
+    assert result.exit_code == 0, result.output
+    state = load_checkpoint(out / "last.pt")
+    assert state["step"] == 3 and state["config"]["name"] == "tiny-test"
+    result = runner.invoke(main, ["train", "--resume", "--out", str(out), "--steps", "5", "-q"])
+    assert result.exit_code == 0, result.output
+    assert load_checkpoint(out / "last.pt")["step"] == 5
+    result = runner.invoke(main, ["train", "--preset", "tiny-test", "--set", "loss.alpah=1", "--out", str(out)])
+    assert result.exit_code == 1 and "unknown config key 'loss.alpah'" in result.output
+    assert "Traceback" not in result.output
+
+    export = pytest.importorskip("surfacenet_cli.training.export")
+    onnx_path = tmp_path / "model.onnx"
+    export.export_checkpoint(out / "last.pt", onnx_path)
+    assert onnx_path.is_file()
+
+
+def test_ctrl_c_writes_a_checkpoint_and_exits_130(tmp_path):
+    out = tmp_path / "run"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "surfacenet_cli", "train", "--preset", "tiny-test",
+                             "--steps", "100000", "--out", str(out), "--set", "checkpoint.every=1000000"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=REPO)
+    log = out / "metrics.jsonl"
+    deadline = time.monotonic() + 90
+    while time.monotonic() < deadline and proc.poll() is None:
+        if log.exists() and len(log.read_text().splitlines()) >= 2:
+            break
+        time.sleep(0.2)
+    assert proc.poll() is None, proc.communicate()
+    assert not (out / "last.pt").exists()  # checkpoint.every is huge: only the stop writes one
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err
+    state = load_checkpoint(out / "last.pt")
+    assert state["step"] >= 2
+    steps = [json.loads(x)["step"] for x in log.read_text().splitlines()]
+    assert steps[-1] == state["step"]
