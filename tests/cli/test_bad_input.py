@@ -255,3 +255,16 @@ def test_receptive_field_model_through_the_cli(tmp_path):
     for m in MAP_NAMES:
         values = read_map(tmp_path / "o" / f"flat_{m}.exr", m)
         assert np.ptp(values, axis=(0, 1)).max() < 1e-5, m
+
+
+def test_bad_model_in_a_subprocess_is_one_line(tmp_path, run_cli):
+    corrupt = tmp_path / "corrupt.onnx"
+    corrupt.write_bytes(b"\x08\x07garbage" * 30)
+    wrong = wrong_channels_generator(tmp_path / "wrong.onnx")
+    photo = random_photo(tmp_path / "p.png")
+    for model_path in (corrupt, wrong):
+        proc = run_cli("capture", str(photo), "--model", str(model_path), "-o", str(tmp_path / "out"))
+        assert proc.returncode == 1
+        lines = proc.stderr.strip().splitlines()
+        assert len(lines) == 1 and str(model_path) in lines[0], proc.stderr
+    assert not (tmp_path / "out").exists()
