@@ -429,6 +429,10 @@ def fabric(rng: np.random.Generator, size: int) -> Layer:
     height = depth * (height01 + 0.05 * fib)
     rough = rng.uniform(0.6, 0.95) + 0.05 * fib - 0.05 * height01
     spec = _grey(_f0(rng, 0.025, 0.045), size)
+    if rng.random() < 0.15:  # resin-coated weave (carbon fibre, laminates): glossy, flattened
+        rough = rng.uniform(0.08, 0.3) + 0.02 * fib
+        spec = _grey(_f0(rng, 0.045, 0.06), size)
+        height = height * rng.uniform(0.1, 0.4)
     return Layer(diffuse, spec, rough, height.astype(_F32))
 
 
@@ -584,6 +588,7 @@ def embossed(rng: np.random.Generator, size: int) -> Layer:
     """Embossed or cast relief (dots, tread plate, ribs, grids, ornaments) in metal or plastic,
     with dark, rough residue in the recesses."""
     motif = _motif(rng, size)
+    perforated = rng.random() < 0.2  # grates, lace, punched sheet: recesses are holes
     depth = rng.uniform(0.004, 0.02)
     height = depth * (motif + 0.02 * fbm(rng, size, 32, 3))
     recess = 1.0 - motif
@@ -600,6 +605,10 @@ def embossed(rng: np.random.Generator, size: int) -> Layer:
         rough = rng.uniform(0.2, 0.6) + 0.04 * fbm(rng, size, 24, 3)
         base = Layer(diffuse, _grey(_f0(rng, 0.04, 0.05), size), rough, height)
     grime_col = pick_colour(rng, "leather", 0.2) * 0.4
+    if perforated:  # the background seen through the holes: dark, matte, far below
+        grime_col = pick_colour(rng, "asphalt", 0.3) * rng.uniform(0.3, 1.0)
+        residue = smoothstep(0.3, 0.7, recess)
+        height = height - 2 * depth * residue
     grime = Layer(np.broadcast_to(grime_col, (size, size, 3)).astype(_F32), _grey(0.035, size),
                   np.full((size, size), 0.85, _F32), height)
     return mix_layers(base, grime, residue)
@@ -672,6 +681,101 @@ def plastic(rng: np.random.Generator, size: int) -> Layer:
     return Layer(diffuse, spec, np.asarray(rough, _F32), np.asarray(height, _F32))
 
 
+def marble(rng: np.random.Generator, size: int) -> Layer:
+    """Polished or honed marble, slab or tiles: turbulent veins at two scales over a cloudy base."""
+    u, v = grid_uv(size)
+    base = pick_colour(rng, "marble", 0.08)
+    dark_marble = float(base.mean()) < 0.1
+    vein_col = base * rng.uniform(0.3, 0.7) if not dark_marble else np.clip(base * 6 + 0.3, 0, 0.8)
+    cloud = fbm(rng, size, rng.uniform(2, 5), 5, 0.55)
+    phase = np.zeros((size, size), _F32)
+    joint = np.zeros((size, size), _F32)
+    if rng.random() < 0.4:  # cut into tiles: veins jump at the joints
+        n = int(rng.choice([1, 2, 3, 4]))
+        ids, edge, _, _ = _brick_grid(rng, size, n, n, np.zeros(n), 0.0)
+        phase = _per_cell(rng, ids, n * n) * 10
+        joint = 1 - smoothstep(0.0, 1.0 * size / 256 + 0.5, edge)
+    veins = np.zeros((size, size), _F32)
+    for k, width, strength in ((int(rng.integers(1, 3)), rng.uniform(0.03, 0.1), 1.0),
+                               (int(rng.integers(2, 6)), rng.uniform(0.01, 0.04), rng.uniform(0.3, 0.8))):
+        # Veins are level lines of a gently turbulent coordinate: low-frequency, few octaves,
+        # so they meander instead of scribbling.
+        turb = fbm(rng, size, rng.uniform(1.5, 3), 5, 0.5)
+        a, b = (int(x) for x in rng.integers(0, 2, size=2))
+        coord = k * (u * (1 + a) + v * b) + rng.uniform(0.3, 0.9) * turb + phase
+        dist = np.abs(np.sin(np.pi * coord))
+        halo = rng.uniform(0.2, 0.5) * (1 - smoothstep(0.0, width * rng.uniform(3, 8), dist))
+        veins = np.maximum(veins, strength * np.maximum(1 - smoothstep(0.0, width, dist), halo))
+    diffuse = _lerp(_colour_field(base, cloud, 0.06), np.broadcast_to(vein_col, (size, size, 3)), veins)
+    diffuse = diffuse * (1 - 0.7 * joint)[..., None]
+    polished = rng.random() < 0.7
+    rough = (rng.uniform(0.05, 0.2) if polished else rng.uniform(0.3, 0.5)) + 0.05 * veins + 0.6 * joint
+    height = rng.uniform(0.0002, 0.0008) * (0.3 * fbm(rng, size, 32, 2) - veins * 0.5) - 0.002 * joint
+    spec = _grey(_f0(rng, 0.04, 0.055), size)
+    return Layer(diffuse.astype(_F32), spec, np.asarray(rough, _F32), height.astype(_F32))
+
+
+def rock(rng: np.random.Generator, size: int) -> Layer:
+    """Natural rock (ridged multifractal relief, strata, lichen) or tree bark (vertical furrows)."""
+    bark = rng.random() < 0.3
+    if bark:
+        furrows = normalize01(1 - np.abs(fbm(rng, size, (rng.uniform(1, 3), rng.uniform(8, 20)), 4)))
+        plates = fbm(rng, size, (6, 12), 3)
+        relief = furrows**2 + 0.15 * plates
+        depth = rng.uniform(0.01, 0.03)
+        base = pick_colour(rng, "bark", 0.15)
+        diffuse = _colour_field(base, 0.3 * (relief - 0.5) + 0.1 * plates, 1.0)
+        rough = rng.uniform(0.75, 0.95) + 0.03 * plates
+    else:
+        relief = 0.6 * ridged(rng, size, rng.uniform(2, 5), 5) + 0.4 * normalize01(fbm(rng, size, 8, 5))
+        depth = rng.uniform(0.01, 0.04)
+        base = pick_colour(rng, "stone", 0.15)
+        strata = np.sin(2 * np.pi * (int(rng.integers(2, 10)) * grid_uv(size)[1] + 0.3 * fbm(rng, size, 3, 3)))
+        tone = 0.1 * fbm(rng, size, 6, 4) + rng.uniform(0.0, 0.12) * strata
+        diffuse = _colour_field(base, tone + 0.15 * (relief - 0.5), 1.0)
+        rough = rng.uniform(0.55, 0.9) - 0.1 * relief + 0.03 * fbm(rng, size, 32, 2)
+    if rng.random() < 0.45:  # lichen or moss patches, flat and rough
+        cells = int(rng.integers(6, 20))
+        vor = voronoi(rng, size, cells, 1.0)
+        patch = (1 - smoothstep(0.2, 0.45, vor.f1 + 0.15 * fbm(rng, size, 24, 2)))
+        patch = patch * (_per_cell(rng, vor.cell, cells * cells) < rng.uniform(0.2, 0.6))
+        lichen = _colour_field(pick_colour(rng, "lichen", 0.15), fbm(rng, size, 32, 2), 0.2)
+        diffuse = _lerp(diffuse, lichen, patch)
+        rough = rough + patch * (0.95 - rough)
+        relief = relief + 0.05 * patch
+    spec = _grey(_f0(rng, 0.03, 0.045), size)
+    return Layer(diffuse.astype(_F32), spec, np.asarray(rough, _F32), (depth * relief).astype(_F32))
+
+
+def ground(rng: np.random.Generator, size: int) -> Layer:
+    """Loose ground: gravel of rounded pebbles in dark voids, or sand with wind ripples."""
+    if rng.random() < 0.55:
+        cells = int(rng.integers(8, 36))
+        du, dv = _warp_field(rng, size, 0.3 / cells, 6)
+        vor = voronoi(rng, size, cells, 1.0, du, dv)
+        n = cells * cells
+        radius = rng.uniform(0.45, 0.7) * (0.8 + 0.4 * _per_cell(rng, vor.cell, n))
+        pebble = np.sqrt(np.clip(1 - (vor.f1 / radius) ** 2, 0, 1)) * smoothstep(0.0, 0.08, vor.edge)
+        col = _palette_mix(rng, rng.choice(["stone", "aggregate", "sand"]), vor.cell, n, 0.2)
+        diffuse = col * (0.35 + 0.65 * smoothstep(0.0, 0.3, pebble))[..., None] * np.exp(
+            0.08 * fbm(rng, size, 64, 2))[..., None]
+        height = rng.uniform(0.01, 0.03) * (pebble + 0.03 * fbm(rng, size, 64, 2))
+        rough = rng.uniform(0.45, 0.8) - 0.1 * pebble + 0.3 * (1 - smoothstep(0.0, 0.2, pebble))
+    else:
+        u, v = grid_uv(size)
+        k = int(rng.integers(3, 12))
+        a, b = (int(x) for x in rng.integers(0, 2, size=2))
+        ripple = np.sin(2 * np.pi * (k * (u * (1 + a) + v * b) + 0.4 * fbm(rng, size, 2, 3)))
+        ripple = 0.5 + 0.5 * np.sign(ripple) * np.abs(ripple) ** 0.7
+        grains = fbm(rng, size, 128, 2)
+        height = rng.uniform(0.002, 0.008) * (ripple + 0.05 * grains)
+        base = pick_colour(rng, "sand", 0.1)
+        diffuse = _colour_field(base, 0.15 * grains + 0.05 * fbm(rng, size, 4, 3) + 0.05 * ripple, 1.0)
+        rough = rng.uniform(0.8, 1.0) + 0.02 * grains
+    spec = _grey(_f0(rng, 0.025, 0.04), size)
+    return Layer(diffuse.astype(_F32), spec, np.asarray(rough, _F32), height.astype(_F32))
+
+
 def mix_layers(a: Layer, b: Layer, mask: np.ndarray) -> Layer:
     """Blend two layers: ``b`` where ``mask`` (``(H, W)`` in [0, 1]) is 1, ``a`` where 0."""
     return Layer(
@@ -700,6 +804,9 @@ FAMILY_FUNCTIONS: dict[str, FamilyFn] = {
     "embossed": embossed,
     "printed": printed,
     "plastic": plastic,
+    "marble": marble,
+    "rock": rock,
+    "ground": ground,
 }
 
 #: Families that are metal everywhere ("always") or in some draws or regions ("sometimes");
