@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 import sys
 
@@ -34,7 +33,7 @@ def synth(count: int, output: str, size: int, seed: int, families: tuple[str, ..
     specular and height PNGs plus material.json), an index.json and a contact_sheet.png."""
     from tqdm import tqdm
 
-    from ..training.procedural.files import contact_sheet, write_material, write_png
+    from ..training.procedural.files import contact_sheet, write_json, write_material, write_png
 
     try:
         os.makedirs(output, exist_ok=True)
@@ -55,9 +54,7 @@ def synth(count: int, output: str, size: int, seed: int, families: tuple[str, ..
                 labels.append(name + (f"+{material.mixed_with}" if material.mixed_with else ""))
             bar.update(1)
         bar.close()
-        with open(os.path.join(output, "index.json"), "w", encoding="utf-8") as f:
-            json.dump({"size": size, "materials": index}, f, indent=2)
-            f.write("\n")
+        write_json(os.path.join(output, "index.json"), {"size": size, "materials": index})
         if shown:
             write_png(os.path.join(output, "contact_sheet.png"), contact_sheet(shown, labels))
     except SurfaceNetError as exc:

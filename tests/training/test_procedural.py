@@ -61,6 +61,13 @@ def test_same_seed_is_bitwise_identical_and_seeds_differ():
     assert not np.array_equal(c.height, d.height)
 
 
+def test_a_seed_draws_the_same_family_and_mix_at_every_size():
+    for seed in range(6):
+        a, b = generate_material(seed, 32), generate_material(seed, 48)
+        assert (a.family, a.mixed_with) == (b.family, b.mixed_with)
+        assert b.diffuse.shape == (48, 48, 3)
+
+
 def test_shapes_dtypes_ranges_and_unit_normals(one_per_family):
     for family, mats in one_per_family.items():
         for m in mats:
@@ -160,7 +167,7 @@ def test_material_normals_are_derived_from_its_height(one_per_family):
         m = mats[0]
         np.testing.assert_allclose(m.normal, height_to_normal(m.height, m.height_scale), atol=1e-6,
                                    err_msg=family)
-        assert np.abs(m.normal[..., :2]).max() > 0.01, family  # not flat
+        assert np.abs(m.normal[..., :2]).max() > 0.003, family  # not flat (polished marble is nearly)
 
 
 def _seam_ratio(x: np.ndarray, axis: int) -> float:

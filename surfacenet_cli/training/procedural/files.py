@@ -29,6 +29,7 @@ from .material import Material, to_svbrdf_array
 __all__ = [
     "MATERIAL_FILES",
     "write_material",
+    "write_json",
     "write_png",
     "contact_sheet",
     "SHEET_COLUMNS",
@@ -112,15 +113,20 @@ def write_material(folder: str | os.PathLike, material: Material) -> list[str]:
         "height_encoding": "16-bit grey, 0 = lowest, 65535 = highest; relief = height_scale texture widths",
     }
     path = os.path.join(folder, "material.json")
-
-    def write_json(tmp: str) -> None:
-        with open(tmp, "w", encoding="utf-8") as f:
-            json.dump(info, f, indent=2)
-            f.write("\n")
-
-    _atomic(path, write_json)
+    write_json(path, info)
     written.append(path)
     return written
+
+
+def write_json(path: str | os.PathLike, data: object) -> None:
+    """Write ``data`` as indented JSON, atomically; raises ImageWriteError naming ``path``."""
+
+    def write(tmp: str) -> None:
+        with open(tmp, "w", encoding="utf-8") as f:
+            json.dump(data, f, indent=2)
+            f.write("\n")
+
+    _atomic(os.fspath(path), write)
 
 
 def _downsample(x: np.ndarray, side: int) -> np.ndarray:

@@ -240,7 +240,8 @@ def generate_material(
 
     Args:
         seed: any non-negative integer; the same ``(seed, size, family, mix_probability)`` gives
-            bit-identical maps.
+            bit-identical maps. The same seed at another size draws the same family, mix and
+            parameters (a similar material), not a resampled copy of the same pixels.
         size: side in pixels (square maps), at least 16.
         family: a name in :data:`FAMILIES`, or ``None`` for a random family.
         mix_probability: chance of mixing in a second family through a mask; defaults to
@@ -259,21 +260,24 @@ def generate_material(
         raise ValueError(f"material size must be at least 16 pixels, got {size}")
     if seed < 0:
         raise ValueError(f"seed must be non-negative, got {seed}")
-    rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(size)]))
+    # The choices come first, each stage then draws from its own stream: the family, the mix and
+    # the orientation do not depend on the size or on what another stage drew.
+    choices, rng_a, rng_b, rng_mask, rng_finish = (
+        np.random.default_rng(s) for s in np.random.SeedSequence(int(seed)).spawn(5)
+    )
     names = family_names()
-    name = family if family is not None else names[int(rng.integers(len(names)))]
+    name = family if family is not None else names[int(choices.integers(len(names)))]
     if mix_probability is None:
         mix_probability = DEFAULT_MIX_PROBABILITY if family is None else 0.0
-    layer = FAMILIES[name].fn(rng, size)
-    mixed_with = None
-    if rng.random() < mix_probability:
-        others = [n for n in names if n != name]
-        mixed_with = others[int(rng.integers(len(others)))]
-        other = FAMILIES[mixed_with].fn(rng, size)
-        layer = mix_layers(layer, other, _mix_mask(rng, layer, other, size))
-    layer = _finish(rng, layer, size)
+    others = [n for n in names if n != name]
+    mixed_with = others[int(choices.integers(len(others)))] if choices.random() < mix_probability else None
+    k = int(choices.integers(_SYMMETRIES))
 
-    k = int(rng.integers(_SYMMETRIES))
+    layer = FAMILIES[name].fn(rng_a, size)
+    if mixed_with is not None:
+        other = FAMILIES[mixed_with].fn(rng_b, size)
+        layer = mix_layers(layer, other, _mix_mask(rng_mask, layer, other, size))
+    layer = _finish(rng_finish, layer, size)
     height = _orient(layer.height, k)
     lo, hi = float(height.min()), float(height.max())
     scale = hi - lo
