@@ -195,6 +195,12 @@ def test_maps_tile_seamlessly(family):
                 assert _seam_ratio(x, axis) <= 2.0, (family, seed, name, axis)
 
 
+def test_material_maps_are_read_only():
+    m = generate_material(1, 32, "tiles")
+    with pytest.raises(ValueError):
+        m.diffuse[0, 0, 0] = 1.0
+
+
 def test_stacked_array_in_conventions_order():
     m = generate_material(1, 32, "tiles")
     a = to_svbrdf_array(m)

@@ -81,12 +81,6 @@ def _per_cell(rng: np.random.Generator, ids: np.ndarray, count: int, *shape: int
     return table[ids]
 
 
-def _cavity(height: np.ndarray, sigma: float, depth: float) -> np.ndarray:
-    """``(H, W)`` in [0, 1]: 0 on crests and flats, towards 1 in crevices (local height deficit)."""
-    local = blur(height, sigma) - height
-    return np.clip(local / max(depth, 1e-6), 0.0, 1.0)
-
-
 def _palette_mix(rng: np.random.Generator, palette: str, ids: np.ndarray, count: int,
                  spread: float = 0.15) -> np.ndarray:
     """Per-cell colours ``(H, W, 3)``: each cell a jittered pick from ``palette``."""

@@ -126,6 +126,11 @@ class Material:
     height_scale: float
     mixed_with: str | None = None
 
+    def __post_init__(self) -> None:
+        # A value object: its maps are read-only (copy one to edit it).
+        for name in (*MAP_NAMES, "height"):
+            getattr(self, name).setflags(write=False)
+
     @property
     def size(self) -> int:
         return int(self.diffuse.shape[0])
