@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from cli_helpers import random_photo
+from cli_helpers import random_photo, write_photo
 from click.testing import CliRunner
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -290,3 +290,18 @@ def test_empty_stdin_is_nothing_to_do(model):
     result = invoke("-", "--model", str(model), stdin="")
     assert result.exit_code == 0
     assert "nothing to capture" in result.stderr
+
+
+def test_seamless_maps_equal_a_circular_blur_end_to_end(tmp_path):
+    from onnx_models import blur_generator, circular_box_blur
+
+    model = blur_generator(tmp_path / "blur.onnx", 3)
+    codes = np.random.default_rng(9).integers(0, 256, size=(30, 44, 3), dtype=np.uint8)
+    photo = write_photo(tmp_path / "tex.png", codes)
+    result = invoke(str(photo), "--model", str(model), "--seamless", "--format", "exr32", "--maps", "diffuse",
+                    "--tile", "16", "--overlap", "8", "-o", str(tmp_path / "o"))
+    assert result.exit_code == 0, result.stderr
+    got = read_map(tmp_path / "o" / "tex_diffuse.exr", "diffuse")
+    # Model input 2c - 1 in [-1, 1], blurred, declared range [-1, 1] -> diffuse [0, 1]: blur(c).
+    expected = circular_box_blur(codes / 255.0, 3)[..., :3]
+    np.testing.assert_allclose(got, expected, rtol=0, atol=1e-5)
