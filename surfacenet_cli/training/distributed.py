@@ -16,7 +16,8 @@ from dataclasses import dataclass
 import torch
 import torch.distributed as dist
 
-__all__ = ["DistInfo", "init_distributed", "resolve_device", "shutdown", "any_flag", "barrier", "unwrap"]
+__all__ = ["DistInfo", "init_distributed", "local_rank_from_env", "resolve_device", "shutdown", "any_flag",
+           "barrier", "broadcast_buffers", "unwrap"]
 
 
 @dataclass(frozen=True)
@@ -86,6 +87,17 @@ def any_flag(flag: bool, info: DistInfo, device: torch.device) -> bool:
 def barrier(info: DistInfo) -> None:
     if info.enabled:
         dist.barrier()
+
+
+def broadcast_buffers(module: torch.nn.Module, info: DistInfo) -> None:
+    """Copy rank 0's buffers (BatchNorm running statistics) to every rank.
+
+    DDP broadcasts them at the start of each forward, so after the last step every rank still
+    holds its own update; this makes the final models identical everywhere.
+    """
+    if info.enabled:
+        for buffer in unwrap(module).buffers():
+            dist.broadcast(buffer.data, src=0)
 
 
 def unwrap(module: torch.nn.Module) -> torch.nn.Module:

@@ -685,6 +685,7 @@ class Trainer:
         batch_size = int(self.config["batch_size"])
         interrupted = False
         last_path: Path | None = None
+        first_step = self.step
         session_start = time.perf_counter()
         while self.step < end:
             if ddp.any_flag(self._stop, self.dist, self.device):
@@ -702,7 +703,7 @@ class Trainer:
             if main and self.validation is not None and (self.step % val_every == 0 or self.step == total):
                 validation = self.validate()
             checkpoint = None
-            if main and ((ckpt_every > 0 and self.step % ckpt_every == 0) or self.step == end):
+            if main and ckpt_every > 0 and self.step % ckpt_every == 0 and self.step != end:
                 last_path = self.save("last.pt")
                 checkpoint = str(last_path)
             if main and (self.step % log_every == 0 or validation is not None or self.step == end):
@@ -712,7 +713,10 @@ class Trainer:
                 _append_jsonl(self.run_dir / "metrics.jsonl", record)
             if on_step is not None and main:
                 on_step(StepReport(self.step, total, losses, lr, seconds, validation, checkpoint))
-        if interrupted and main:
+        for module in (self.generator, self.discriminator):
+            if module is not None:
+                ddp.broadcast_buffers(module, self.dist)
+        if main and (interrupted or self.step != first_step):
             last_path = self.save("last.pt")
         ddp.barrier(self.dist)
         return TrainResult(step=self.step, interrupted=interrupted, checkpoint=last_path, metrics=self.metrics,
@@ -787,12 +791,14 @@ def build_validation_set(split: Mapping[str, Any] | None, root: Path, *, dataset
                          device: torch.device, max_items: int | None = None) -> ValidationSet | None:
     """The validation items of ``split["validation"]`` for the split keys in ``datasets``.
 
-    ``des19`` items are read from ``root/des19/input`` strips (the authors' render + its maps);
-    ``pbr`` items from ``root/pbr`` folders, rendered under the centred paper flash
-    (:func:`render.flash_scene`) without camera noise.
+    ``des19`` items: maps from ``root/des19/gt`` strips, input = the first tile of the same-named
+    ``root/des19/input`` strip (the dataset authors' own flash render; the other tiles are other
+    renders, not maps). ``pbr`` items: ``root/pbr`` folders, rendered here under the centred
+    paper flash (:func:`render.flash_scene`) without camera noise. Maps are centre-cropped
+    square and resampled to ``size``.
     """
     from . import render as R
-    from .materials import load_materials
+    from .materials import load_materials, read_pixels
 
     if split is None:
         raise InputError("validation needs data.split_file (or set validation.every=0)")
@@ -803,15 +809,20 @@ def build_validation_set(split: Mapping[str, Any] | None, root: Path, *, dataset
             raise InputError(f"unknown validation dataset {key!r}; valid: des19, pbr")
         if not wanted.get(key):
             continue
-        folder = root / ("des19/input" if key == "des19" else "pbr")
+        folder = root / ("des19/gt" if key == "des19" else "pbr")
         materials, _ = load_materials(folder, names=wanted[key], max_size=max(size, 256) * 2,
                                       on_skip=lambda message: None)
         for m in materials:
             svbrdf = _square(torch.from_numpy(m.stacked().transpose(2, 0, 1).copy()), size, svbrdf=True)
             if key == "des19":
-                if m.image is None:
+                render_path = root / "des19" / "input" / f"{m.name}.png"
+                if not render_path.is_file():
                     continue
-                image = _square(torch.from_numpy(np.ascontiguousarray(m.image.transpose(2, 0, 1))), size,
+                strip = read_pixels(render_path)
+                tile = np.clip(strip[:, : strip.shape[0], :3], 0.0, 1.0)
+                if tile.shape[-1] == 1:
+                    tile = np.repeat(tile, 3, axis=-1)
+                image = _square(torch.from_numpy(np.ascontiguousarray(tile.transpose(2, 0, 1))), size,
                                 svbrdf=False)
             else:
                 radiance = R.render(svbrdf[None], R.flash_scene(1))

@@ -54,8 +54,10 @@ def make_data(root: Path, size: int = 64) -> Path:
     for sub, tiles, names in (("gt", 4, ("s0", "s1")), ("input", 5, ("s1",))):
         (root / "des19" / sub).mkdir(parents=True)
         for name in names:
+            # gt: [normal | diffuse | roughness | specular]; input: 5 renders, the first one used.
             strip = rng.uniform(0.05, 0.95, (size, size * tiles, 3))
-            strip[:, (tiles - 4) * size : (tiles - 3) * size] = (0.5, 0.5, 1.0)  # flat normal tile
+            if sub == "gt":
+                strip[:, :size] = (0.5, 0.5, 1.0)  # flat normal tile
             write_png(root / "des19" / sub / f"{name}.png", strip)
     (root / "real" / "a").mkdir(parents=True)
     for i in range(3):
@@ -349,6 +351,11 @@ def test_validation_metrics_and_contact_sheet(tmp_path):
                                                             "snapshot_items": 2})
     trainer = Trainer(cfg, tmp_path / "run")
     assert trainer.validation.names == ["des19/s1", "pbr/mat2"]
+    # des19 input = the first tile of the input strip (the authors' render), as stored.
+    spec_in = oiio.ImageInput.open(str(tmp_path / "data" / "des19" / "input" / "s1.png"))
+    tile = spec_in.read_image(0, 0, 0, 3, "float")[:, :64]
+    spec_in.close()
+    assert np.allclose(trainer.validation.images[0].permute(1, 2, 0).numpy(), tile, atol=1e-6)
     trainer.run()
     metrics = load_checkpoint(tmp_path / "run" / "last.pt")["metrics"]
     assert set(metrics) == {"all", "des19", "pbr", "score"}
@@ -428,9 +435,10 @@ def test_cli_trains_and_writes_a_checkpoint_export_can_read(tmp_path):
     assert result.exit_code == 1 and "unknown config key 'loss.alpah'" in result.output
     assert "Traceback" not in result.output
 
-    export = pytest.importorskip("surfacenet_cli.training.export")
+    # `surfacenet export` reads the checkpoint (generator_config + weights) and verifies the graph.
     onnx_path = tmp_path / "model.onnx"
-    export.export_checkpoint(out / "last.pt", onnx_path)
+    result = runner.invoke(main, ["export", str(out / "last.pt"), "-o", str(onnx_path), "-q"])
+    assert result.exit_code == 0, result.output
     assert onnx_path.is_file()
 
 
