@@ -61,11 +61,15 @@ def _write_json_atomically(path: Path, doc: dict) -> None:
 @click.option("--bars", is_flag=True,
               help="Check the quality bars (flash: every map and rendering RMSE <= 0.6x baseline; "
                    "natural: every map <= 0.7x baseline); exit 1 if one fails.")
+@click.option("--save-inputs", "save_inputs", type=click.Path(file_okay=False, path_type=Path),
+              help="Also write each sample's input photo as {name}.png here (in {lighting}/ with --lighting both), "
+                   "to run capture on them and compare with --predictions. Without --model or --predictions, "
+                   "only writes the photos.")
 @click.option("--json-out", "json_out", type=click.Path(dir_okay=False, path_type=Path),
               help="Write every number (per sample and means) to this JSON file.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
 def evaluate(data, split, subset, inputs, model, predictions, lighting, seed, size, tile, overlap, threads,
-             no_msssim, bars, json_out, quiet) -> None:
+             no_msssim, bars, save_inputs, json_out, quiet) -> None:
     """RMSE per map and of 5 flash renderings, MS-SSIM per map, beside the trivial baseline
     (flat normal, photo as diffuse, roughness 0.5, specular 0.04).
 
@@ -74,6 +78,8 @@ def evaluate(data, split, subset, inputs, model, predictions, lighting, seed, si
       surfacenet eval --model models/surfacenet-compact.onnx --split configs/split.json --data ../shared/data
       surfacenet eval --model m.onnx --data ../shared/data/des19          # gt/ + authors' input/ renders
       surfacenet eval --model m.onnx --data my_materials/ --lighting natural
+      surfacenet eval --data ../shared/data/des19 --save-inputs photos/   # photos only
+      surfacenet capture photos/ -o maps/ --format png16
       surfacenet eval --predictions maps/ --data ../shared/data/des19     # compare capture's output
     """
     from tqdm import tqdm
@@ -97,7 +103,12 @@ def evaluate(data, split, subset, inputs, model, predictions, lighting, seed, si
             source = {"predictions": str(predictions)}
 
             def predict(sample):
-                return E.load_predictions(predictions, sample.name, sample.photo.shape[:2])
+                # With --lighting both, {predictions}/{lighting}/ (as --save-inputs lays them out) wins.
+                folder = predictions / sample.lighting
+                folder = folder if folder.is_dir() else predictions
+                return E.load_predictions(folder, sample.name, sample.photo.shape[:2])
+        elif model is None and save_inputs is not None:
+            source, predict = {}, None  # only write the photos
         else:
             from ..session import load_generator, resolve_model_path
 
@@ -113,6 +124,16 @@ def evaluate(data, split, subset, inputs, model, predictions, lighting, seed, si
         for light in lightings:
             samples = E.build_eval_set(data, split=split, subset=subset, lighting=light, seed=seed, size=size,
                                        inputs=inputs, on_skip=warn)
+            if save_inputs is not None:
+                from ..training.preview import write_png
+
+                folder = save_inputs / light if len(lightings) > 1 else save_inputs
+                folder.mkdir(parents=True, exist_ok=True)
+                for sample in samples:
+                    write_png(folder / f"{sample.name}.png", sample.photo)
+                if predict is None:
+                    click.echo(f"wrote {len(samples)} {light} photos to {folder}", err=True)
+                    continue
             show = not quiet and sys.stderr.isatty()
             with tqdm(total=len(samples), desc=f"eval {light}", unit="material", disable=not show,
                       file=sys.stderr) as bar:
@@ -122,6 +143,8 @@ def evaluate(data, split, subset, inputs, model, predictions, lighting, seed, si
                 warn(message)
             reports.append(report)
 
+        if predict is None:
+            return
         results = []
         for i, report in enumerate(reports):
             if i:

@@ -234,3 +234,24 @@ def test_render_errors_are_one_line_and_write_nothing(tmp_path):
     result = CliRunner().invoke(main, ["render", str(tmp_path / "strips" / "m.png"), "-o",
                                                        str(tmp_path / "missing_dir" / "s.png")])
     assert result.exit_code == 1 and "missing_dir" in result.stderr
+
+
+def test_saved_inputs_captured_and_compared_give_the_model_numbers(tmp_path):
+    """--save-inputs, then capture, then --predictions: the same numbers as running the model."""
+    make_strips(tmp_path / "strips")
+    model = constant_model(tmp_path / "tiny.onnx")
+    photos, preds = tmp_path / "photos", tmp_path / "preds"
+    result = run(["eval", "--data", str(tmp_path / "strips"), "--save-inputs", str(photos)])
+    assert result.exit_code == 0 and sorted(p.name for p in photos.iterdir()) == ["a.png", "b.png"]
+    result = run(["capture", str(photos), "-o", str(preds), "--model", str(model), "--format", "png16", "-q"])
+    assert result.exit_code == 0, result.output
+    direct, compared = tmp_path / "direct.json", tmp_path / "compared.json"
+    assert run(["eval", "--model", str(model), "--data", str(tmp_path / "strips"), "--no-msssim",
+                "--json-out", str(direct), "-q"]).exit_code == 0
+    assert run(["eval", "--predictions", str(preds), "--data", str(tmp_path / "strips"), "--no-msssim",
+                "--json-out", str(compared), "-q"]).exit_code == 0
+    a = json.loads(direct.read_text())["results"][0]["summary"]["all"]
+    b = json.loads(compared.read_text())["results"][0]["summary"]["all"]
+    for key, value in a["model"].items():
+        assert b["model"][key] == pytest.approx(value, abs=1e-3), key
+    assert b["baseline"] == a["baseline"]
