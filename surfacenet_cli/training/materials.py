@@ -625,7 +625,8 @@ def load_material(path: str | Path, **kwargs) -> MaterialSample:
 
 def find_materials(root: str | Path) -> list[Path]:
     """Candidate materials under ``root``: ``root`` itself if it is a strip or material folder,
-    else its strip images and material sub-folders (one level), sorted by name.
+    else its strip images and material sub-folders (one level), sorted by name. Next to material
+    sub-folders, only images shaped like strips (4:1 or 5:1) count (a contact sheet does not).
 
     Raises:
         DatasetError: when ``root`` does not exist.
@@ -635,13 +636,26 @@ def find_materials(root: str | Path) -> list[Path]:
         raise DatasetError(f"{root}: no such file or folder")
     if root.is_file() or detect_layout(root) is not None:
         return [root]
-    found = []
-    for child in sorted(root.iterdir()):
-        if child.is_dir() and detect_layout(child) is not None:
-            found.append(child)
-        elif child.is_file() and child.suffix.lower() in IMAGE_EXTENSIONS:
-            found.append(child)
-    return found
+    folders = [c for c in sorted(root.iterdir()) if c.is_dir() and detect_layout(c) is not None]
+    images = [c for c in sorted(root.iterdir())
+              if c.is_file() and c.suffix.lower() in IMAGE_EXTENSIONS and not c.name.startswith(".")]
+    if folders:
+        # Beside material folders, loose pictures (synth's contact sheet, previews) are strips only
+        # if they have a strip's shape; in a folder of strips, every image is one (or reported).
+        images = [p for p in images if _has_strip_shape(p)]
+    return sorted(folders + images)
+
+
+def _has_strip_shape(path: Path) -> bool:
+    import OpenImageIO as oiio
+
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        oiio.geterror()  # clear it: an unreadable loose file is simply not a strip
+        return False
+    spec = inp.spec()
+    inp.close()
+    return spec.height > 0 and spec.width in (4 * spec.height, 5 * spec.height)
 
 
 def load_materials(

@@ -292,6 +292,7 @@ def test_find_materials_mixes_strips_and_folders(tmp_path):
         write_image(folder / f"{name}.png", np.full((4, 4, 3), 0.5))
     (tmp_path / "notes.txt").write_text("x")
     (tmp_path / "empty_dir").mkdir()
+    write_image(tmp_path / "contact_sheet.png", np.zeros((8, 12, 3)))  # not strip-shaped: ignored here
     found = mat.find_materials(tmp_path)
     assert [p.name for p in found] == ["f", "s.png"]
     assert mat.find_materials(folder) == [folder]
