@@ -35,6 +35,18 @@ def _write_json_atomically(path: Path, doc: dict) -> None:
         raise ImageWriteError(f"{path}: cannot write ({exc.strerror or exc})") from None
 
 
+def _training_module():
+    """The torch-side library behind this command, with a friendly message when torch is missing."""
+    import importlib
+
+    try:
+        return importlib.import_module("surfacenet_cli.training.evaluation")
+    except ModuleNotFoundError as exc:
+        if exc.name in ("torch", "pytorch_msssim"):
+            raise click.ClickException("'surfacenet eval' needs PyTorch: pip install 'surfacenet[train]'") from None
+        raise
+
+
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--data", "data", required=True, type=click.Path(path_type=Path),
               help="Data: with --split, the root holding des19/ and pbr/; else a des19 root (gt/ + input/), "
@@ -97,7 +109,7 @@ def evaluate(data, split, subset, inputs, model, predictions, lighting, seed, si
         tqdm.write(f"warning: {message}", file=sys.stderr)
 
     try:
-        from ..training import evaluation as E
+        E = _training_module()
 
         if predictions is not None:
             source = {"predictions": str(predictions)}

@@ -13,6 +13,18 @@ import click
 from ..conventions import NORMAL_CONVENTIONS
 
 
+def _training_module():
+    """The torch-side library behind this command, with a friendly message when torch is missing."""
+    import importlib
+
+    try:
+        return importlib.import_module("surfacenet_cli.training.preview")
+    except ModuleNotFoundError as exc:
+        if exc.name in ("torch", "pytorch_msssim"):
+            raise click.ClickException("'surfacenet render' needs PyTorch: pip install 'surfacenet[train]'") from None
+        raise
+
+
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("maps", nargs=-1, required=True, type=click.Path(path_type=Path), metavar="MAPS...")
 @click.option("-o", "--output", "output", required=True, type=click.Path(dir_okay=False, path_type=Path),
@@ -45,7 +57,7 @@ def render(maps, output, photo, size, flash, natural, seed, normal_convention) -
     try:
         from .. import io as sio
         from ..colorspace import linear_to_srgb
-        from ..training import preview
+        preview = _training_module()
 
         preview.check_output(output)
         material = preview.load_maps_for_preview(maps, normal_convention=normal_convention)

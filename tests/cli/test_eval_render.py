@@ -255,3 +255,16 @@ def test_saved_inputs_captured_and_compared_give_the_model_numbers(tmp_path):
     for key, value in a["model"].items():
         assert b["model"][key] == pytest.approx(value, abs=1e-3), key
     assert b["baseline"] == a["baseline"]
+
+
+@pytest.mark.parametrize("args", [["eval", "--data", "x"], ["render", "x", "-o", "y.png"]])
+def test_without_torch_the_commands_say_which_extra_to_install(args):
+    import subprocess
+    import sys
+
+    code = ("import sys; sys.modules['torch'] = None; from surfacenet_cli.cli import main; "
+            f"main({args!r}, prog_name='surfacenet')")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1
+    assert "needs PyTorch" in proc.stderr and "surfacenet[train]" in proc.stderr
+    assert "Traceback" not in proc.stderr
