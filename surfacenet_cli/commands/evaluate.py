@@ -17,6 +17,17 @@ import click
 _LIGHTING_CHOICES = ("flash", "natural", "both")
 
 
+def _finite_or_none(value):
+    """JSON has no NaN: undefined numbers (MS-SSIM of tiny images) become null."""
+    if isinstance(value, float) and value != value:
+        return None
+    if isinstance(value, dict):
+        return {k: _finite_or_none(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_finite_or_none(v) for v in value]
+    return value
+
+
 def _write_json_atomically(path: Path, doc: dict) -> None:
     from ..errors import ImageWriteError
 
@@ -24,7 +35,7 @@ def _write_json_atomically(path: Path, doc: dict) -> None:
     temp = folder / f".{path.name}.tmp-{secrets.token_hex(4)}"
     try:
         with open(temp, "w", encoding="utf-8") as f:
-            json.dump(doc, f, indent=1, sort_keys=False, allow_nan=True)
+            json.dump(_finite_or_none(doc), f, indent=1, allow_nan=False)
             f.write("\n")
         os.replace(temp, path)
     except OSError as exc:

@@ -257,7 +257,8 @@ def _item_generator(seed: int | None, *keys: int) -> torch.Generator:
     if seed is None:
         value = int(torch.randint(0, 2**62, (1,)))
     else:
-        value = int(np.random.SeedSequence([seed, *keys]).generate_state(1, dtype=np.uint64)[0] >> 2)
+        entropy = [int(k) % 2**63 for k in (seed, *keys)]
+        value = int(np.random.SeedSequence(entropy).generate_state(1, dtype=np.uint64)[0] >> 2)
     return torch.Generator().manual_seed(value)
 
 

@@ -57,18 +57,18 @@ def constant_model(path: Path) -> Path:
     return path
 
 
-def make_strips(folder: Path, names=("a", "b")) -> dict[str, dict[str, np.ndarray]]:
+def make_strips(folder: Path, names=("a", "b"), tile: int = TILE) -> dict[str, dict[str, np.ndarray]]:
     """5-tile strips [render | normal | diffuse | roughness | specular]; returns the stored tiles."""
     folder.mkdir(parents=True, exist_ok=True)
     out = {}
     for i, name in enumerate(names):
         rng = np.random.default_rng(i)
-        n = np.concatenate([rng.uniform(-0.4, 0.4, (TILE, TILE, 2)), np.ones((TILE, TILE, 1))], -1)
+        n = np.concatenate([rng.uniform(-0.4, 0.4, (tile, tile, 2)), np.ones((tile, tile, 1))], -1)
         n /= np.linalg.norm(n, axis=-1, keepdims=True)
-        tiles = [rng.uniform(0, 1, (TILE, TILE, 3)), (n + 1) / 2, rng.uniform(0.1, 0.9, (TILE, TILE, 3)),
-                 np.repeat(rng.uniform(0.2, 0.8, (TILE, TILE, 1)), 3, -1), rng.uniform(0.02, 0.1, (TILE, TILE, 3))]
+        tiles = [rng.uniform(0, 1, (tile, tile, 3)), (n + 1) / 2, rng.uniform(0.1, 0.9, (tile, tile, 3)),
+                 np.repeat(rng.uniform(0.2, 0.8, (tile, tile, 1)), 3, -1), rng.uniform(0.02, 0.1, (tile, tile, 3))]
         stored = write_image(folder / f"{name}.png", np.concatenate(tiles, axis=1))
-        out[name] = {k: stored[:, j * TILE : (j + 1) * TILE] for j, k in enumerate(["render", *MAP_NAMES_STRIP])}
+        out[name] = {k: stored[:, j * tile : (j + 1) * tile] for j, k in enumerate(["render", *MAP_NAMES_STRIP])}
     return out
 
 
@@ -268,3 +268,15 @@ def test_without_torch_the_commands_say_which_extra_to_install(args):
     assert proc.returncode == 1
     assert "needs PyTorch" in proc.stderr and "surfacenet[train]" in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_undefined_msssim_of_tiny_images_is_null_in_the_json(tmp_path):
+    make_strips(tmp_path / "strips", names=("t",), tile=24)
+    out = tmp_path / "e.json"
+    result = run(["eval", "--model", str(constant_model(tmp_path / "m.onnx")), "--data", str(tmp_path / "strips"),
+                  "--json-out", str(out), "-q"])
+    assert result.exit_code == 0, result.output
+    text = out.read_text()
+    assert "NaN" not in text
+    summary = json.loads(text)["results"][0]["summary"]["all"]
+    assert summary["model"]["msssim_diffuse"] is None and summary["model"]["diffuse"] > 0
