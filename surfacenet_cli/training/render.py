@@ -14,8 +14,8 @@ irradiance for directional ones (see :mod:`surfacenet_cli.training.scenes` for t
 units: a white Lambertian at normal incidence under unit irradiance has radiance ``1/π``).
 
 Maps come in the conventions of :mod:`surfacenet_cli.conventions` (``(B, 10, H, W)``, linear,
-unit normals +Y up). Computation is float32 whatever the input dtype or autocast state; the output
-is float32 linear radiance ``(B, 3, H, W)``, on the input's device.
+unit normals +Y up). Computation is float32 whatever the autocast state (float64 maps stay float64,
+for references and gradcheck); the output is linear radiance ``(B, 3, H, W)`` on the maps' device.
 
 The scene and photo helpers are re-exported here: this module is the renderer's public face.
 """
@@ -149,23 +149,25 @@ def render(svbrdf: torch.Tensor, scene: Scene) -> torch.Tensor:
         svbrdf: ``(B, 10, H, W)`` maps in the conventional order and encoding (any float dtype;
         normals are renormalised, other maps clamped to [0, 1]).
         scene: a :class:`Scene` of batch ``B`` (on any device; moved to the maps' device).
-        returns: ``(B, 3, H, W)`` float32 linear radiance.
+        returns: ``(B, 3, H, W)`` linear radiance, float32 (float64 for float64 maps).
     """
     _check(svbrdf, scene)
     with torch.autocast(svbrdf.device.type, enabled=False):
-        x = svbrdf.float()
+        # Half precisions are promoted to float32; float64 stays (gradcheck, references).
+        work = torch.float64 if svbrdf.dtype == torch.float64 else torch.float32
+        x = svbrdf.to(work)
         dev = x.device
-        scene = scene.to(device=dev, dtype=torch.float32)
+        scene = scene.to(device=dev, dtype=work)
         b, _, hgt, wid = x.shape
         diffuse = x[:, CHANNEL_SLICES["diffuse"]].clamp(0.0, 1.0).unsqueeze(1)
         normal = F.normalize(x[:, CHANNEL_SLICES["normal"]], dim=1, eps=1e-12).unsqueeze(1)
         rough = x[:, CHANNEL_SLICES["roughness"]].clamp(0.0, 1.0)
         alpha = roughness_to_alpha(rough).clamp_min(ALPHA_MIN).unsqueeze(1)
         specular = x[:, CHANNEL_SLICES["specular"]].clamp(0.0, 1.0).unsqueeze(1)
-        pts = surface_points(hgt, wid, device=dev)[None, None]  # (1, 1, 3, H, W)
+        pts = surface_points(hgt, wid, device=dev, dtype=work)[None, None]  # (1, 1, 3, H, W)
         wo = F.normalize(scene.camera[:, None, :, None, None] - pts, dim=2, eps=1e-12)
 
-        out = torch.zeros(b, 3, hgt, wid, device=dev)
+        out = torch.zeros(b, 3, hgt, wid, device=dev, dtype=work)
         points = _active(scene.light_intensity.detach().abs().sum(-1) > 0)
         for start in range(0, points.numel(), _LIGHT_CHUNK):
             idx = points[start:start + _LIGHT_CHUNK]
