@@ -47,8 +47,9 @@ key                        meaning
                            ``scale_range``: window side / crop side, log-uniform (zoom)
 ``data.num_workers``       loader worker processes (0: in-process; best on a few CPU cores)
 ``validation.*``           ``every`` (0 = off), ``datasets`` (split keys to validate on),
-                           ``size`` (square size of validation inputs), ``max_items``,
-                           ``snapshot_items`` (rows of the contact sheet), ``batch_size``
+                           ``lightings`` (``flash``, ``natural``), ``seed`` (of our renders),
+                           ``size`` (square size of validation inputs), ``max_items`` (per
+                           lighting), ``snapshot_items`` (rows of the contact sheet), ``batch_size``
 ``checkpoint.every``       steps between ``last.pt`` rewrites
 ``checkpoint.keep_best``   also keep ``best.pt`` (lowest validation rendering RMSE)
 ``log_every``              steps between ``metrics.jsonl`` lines
@@ -118,6 +119,8 @@ DEFAULTS: dict[str, Any] = {
     "validation": {
         "every": 1000,
         "datasets": ["des19", "pbr"],
+        "lightings": ["flash", "natural"],
+        "seed": 0,
         "size": 256,
         "max_items": 0,
         "snapshot_items": 4,
@@ -151,7 +154,10 @@ PRESETS: dict[str, dict[str, Any]] = {
         "batch_size": 6,
         "crop_size": 192,
         "device": "cpu",
+        "real_batch_size": 3,
         "generator": {"name": "compact"},
+        # Half the paper's discriminator width: ~4x fewer D FLOPs, in proportion to the compact G.
+        "discriminator": {"name": "patch", "base": 32},
         "optimizer": {"lr": 2e-4},
         "schedule": {"type": "cosine", "warmup_steps": 200, "min_lr_ratio": 0.05},
         "loss": {"adversarial_start": 500},
@@ -238,6 +244,7 @@ def apply_overrides(config: Mapping[str, Any], overrides: Iterable[str]) -> dict
     return out
 
 
+_LIGHTINGS = ("flash", "natural")
 _CHOICES = {
     "precision": ("bf16", "fp32"),
     "loss.gan": ("standard", "lsgan"),
@@ -280,6 +287,9 @@ def validate(config: Mapping[str, Any]) -> dict[str, Any]:
             raise InputError(f"config data.sources[{i}] ({source['type']}) needs a path")
     if sum(float(s.get("weight", 1.0)) for s in sources) <= 0:
         raise InputError("config data.sources weights sum to 0")
+    bad = [x for x in config["validation"]["lightings"] if x not in _LIGHTINGS]
+    if bad:
+        raise InputError(f"config validation.lightings must be among {', '.join(_LIGHTINGS)}; got {bad}")
     for i, folder in enumerate(config["data"]["real_photos"]):
         if not isinstance(folder, Mapping) or not folder.get("path"):
             raise InputError(f"config data.real_photos[{i}] must be {{path, weight}}; got {folder!r}")

@@ -58,6 +58,7 @@ __all__ = [
     "ValidationSet",
     "build_validation_set",
     "evaluate_generator",
+    "snapshot_indices",
     "write_contact_sheet",
     "TrainResult",
     "Trainer",
@@ -329,11 +330,25 @@ class DataStream:
 
 
 def _render_inputs(svbrdf: torch.Tensor, g: torch.Generator, scenes: Mapping[str, Any]) -> torch.Tensor:
-    """Rendered training photos for a batch of maps, on their device (sRGB in [0, 1])."""
+    """Rendered training photos for a batch of maps, on their device (sRGB in [0, 1]).
+
+    Flash-lit and naturally lit items are rendered in two calls of :func:`datasets.render_inputs`:
+    a mixed batch pads every item's light list to the natural scenes' many lights, which costs
+    about ten times a flash render for the flash items too.
+    """
     from .datasets import render_inputs
 
+    options = dict(scenes)
+    fraction = float(options.pop("natural_fraction", 0.0))
+    natural = torch.rand(svbrdf.shape[0], generator=g) < fraction
+    out = torch.empty(svbrdf.shape[0], 3, *svbrdf.shape[2:], device=svbrdf.device)
     with torch.no_grad(), torch.autocast(svbrdf.device.type, enabled=False):
-        return render_inputs(svbrdf, generator=g, **scenes).float().clamp(0.0, 1.0)
+        for mask, share in ((~natural, 0.0), (natural, 1.0)):
+            if bool(mask.any()):
+                idx = mask.nonzero().flatten().to(svbrdf.device)
+                photo = render_inputs(svbrdf[idx], generator=g, natural_fraction=share, **options)
+                out[idx] = photo.float().clamp(0.0, 1.0)
+    return out
 
 
 # ------------------------------------------------------------------------------ schedule
@@ -511,6 +526,7 @@ class Trainer:
             self.validation = build_validation_set(
                 _load_split(self.config), Path(self.config["data"]["root"]).expanduser(),
                 datasets=list(val["datasets"]), size=int(val["size"]), device=self.device,
+                lightings=list(val["lightings"]), seed=int(val["seed"]),
                 max_items=int(val.get("max_items") or 0) or None)
         self._stop = False
 
@@ -734,13 +750,14 @@ class Trainer:
             val = self.config["validation"]
             metrics = evaluate_generator(g, self.validation, device=self.device, precision=self.precision,
                                          batch_size=int(val["batch_size"]))
-            if int(val["snapshot_items"]) > 0:
-                n = int(val["snapshot_items"])
+            idx = snapshot_indices(len(self.validation.names), int(val["snapshot_items"]))
+            if idx:
+                images, truth = self.validation.images[idx], self.validation.svbrdf[idx]
                 with _precision_ctx(self.device, self.precision):
-                    pred = g(self.validation.images[:n] * 2.0 - 1.0).float()
+                    pred = g(images * 2.0 - 1.0).float()
                 try:
                     write_contact_sheet(self.run_dir / "snapshots" / f"step_{self.step:07d}.png",
-                                        self.validation.images[:n], pred, self.validation.svbrdf[:n])
+                                        images, pred, truth)
                 except OSError as exc:  # a lost snapshot must not end a long run
                     metrics["snapshot_error"] = str(exc)
         finally:
@@ -765,14 +782,15 @@ class ValidationSet:
     """Held-out materials with their input photos, on the device.
 
     Attributes:
-        names: ``group/name`` of each item.
+        names: ``lighting/group/name`` of each item.
+        lightings: ``flash`` or ``natural``, per item.
         groups: the split key of each item (``des19``, ``pbr``).
-        images: ``(N, 3, s, s)`` input photos, sRGB in [0, 1] (des19: the authors' own flash
-            renders; pbr: rendered here under the centred paper flash).
+        images: ``(N, 3, s, s)`` input photos, sRGB in [0, 1].
         svbrdf: ``(N, 10, s, s)`` ground-truth maps.
     """
 
     names: list[str]
+    lightings: list[str]
     groups: list[str]
     images: torch.Tensor
     svbrdf: torch.Tensor
@@ -788,62 +806,48 @@ def _square(t: torch.Tensor, size: int, *, svbrdf: bool) -> torch.Tensor:
 
 
 def build_validation_set(split: Mapping[str, Any] | None, root: Path, *, datasets: Sequence[str], size: int,
-                         device: torch.device, max_items: int | None = None) -> ValidationSet | None:
-    """The validation items of ``split["validation"]`` for the split keys in ``datasets``.
+                         device: torch.device, lightings: Sequence[str] = ("flash",), seed: int = 0,
+                         max_items: int | None = None) -> ValidationSet:
+    """The ``split["validation"]`` materials of the sets in ``datasets``, as ``surfacenet eval`` sees them.
 
-    ``des19`` items: maps from ``root/des19/gt`` strips, input = the first tile of the same-named
-    ``root/des19/input`` strip (the dataset authors' own flash render; the other tiles are other
-    renders, not maps). ``pbr`` items: ``root/pbr`` folders, rendered here under the centred
-    paper flash (:func:`render.flash_scene`) without camera noise. Maps are centre-cropped
-    square and resampled to ``size``.
+    Items come from :func:`evaluation.build_eval_set` (des19: the dataset authors' flash renders
+    under ``flash``; pbr and natural light: our renderer with the training camera effects, seeded
+    per material name), so validation during training and ``make eval`` measure the same thing.
+    Photos and maps are centre-cropped square and resampled to ``size``; ``max_items`` keeps the
+    first items of each lighting.
     """
-    from . import render as R
-    from .materials import load_materials, read_pixels
+    from .evaluation import build_eval_set
+    from .materials import stack_maps
 
     if split is None:
         raise InputError("validation needs data.split_file (or set validation.every=0)")
-    wanted = split.get("validation", {})
-    names, groups, images, maps = [], [], [], []
-    for key in datasets:
-        if key not in ("des19", "pbr"):
-            raise InputError(f"unknown validation dataset {key!r}; valid: des19, pbr")
-        if not wanted.get(key):
-            continue
-        folder = root / ("des19/gt" if key == "des19" else "pbr")
-        materials, _ = load_materials(folder, names=wanted[key], max_size=max(size, 256) * 2,
-                                      on_skip=lambda message: None)
-        for m in materials:
-            svbrdf = _square(torch.from_numpy(m.stacked().transpose(2, 0, 1).copy()), size, svbrdf=True)
-            if key == "des19":
-                render_path = root / "des19" / "input" / f"{m.name}.png"
-                if not render_path.is_file():
-                    continue
-                strip = read_pixels(render_path)
-                tile = np.clip(strip[:, : strip.shape[0], :3], 0.0, 1.0)
-                if tile.shape[-1] == 1:
-                    tile = np.repeat(tile, 3, axis=-1)
-                image = _square(torch.from_numpy(np.ascontiguousarray(tile.transpose(2, 0, 1))), size,
-                                svbrdf=False)
-            else:
-                radiance = R.render(svbrdf[None], R.flash_scene(1))
-                image = R.to_photo(radiance)[0]
-            names.append(f"{key}/{m.name}")
-            groups.append(key)
-            images.append(image.clamp(0, 1))
-            maps.append(svbrdf)
-    if max_items:
-        names, groups, images, maps = names[:max_items], groups[:max_items], images[:max_items], maps[:max_items]
-    if not names:
-        return None
-    return ValidationSet(names, groups, torch.stack(images).to(device), torch.stack(maps).to(device))
+    available = split.get("validation", {})
+    missing = [k for k in datasets if k not in available]
+    if missing:
+        raise InputError(f"validation dataset(s) {', '.join(missing)} not in the split's validation sets "
+                         f"({', '.join(available) or 'none'})")
+    subset = {"validation": {k: available[k] for k in datasets}}
+    names, lights, groups, images, maps = [], [], [], [], []
+    for lighting in lightings:
+        samples = build_eval_set(root, split=subset, subset="validation", lighting=lighting, seed=seed, size=size)
+        for sample in samples[: max_items or None]:
+            photo = torch.from_numpy(np.ascontiguousarray(sample.photo.transpose(2, 0, 1)))
+            stacked = torch.from_numpy(np.ascontiguousarray(stack_maps(sample.maps).transpose(2, 0, 1)))
+            names.append(f"{lighting}/{sample.group}/{sample.name}")
+            lights.append(lighting)
+            groups.append(sample.group)
+            images.append(_square(photo, size, svbrdf=False).clamp(0, 1))
+            maps.append(_square(stacked, size, svbrdf=True))
+    return ValidationSet(names, lights, groups, torch.stack(images).to(device), torch.stack(maps).to(device))
 
 
 @torch.no_grad()
 def evaluate_generator(generator: nn.Module, vset: ValidationSet, *, device: torch.device, precision: str,
                        batch_size: int = 4) -> dict[str, Any]:
-    """Mean paper metrics (:func:`metrics.svbrdf_metrics`) per group and over all items.
+    """Mean paper metrics (:func:`metrics.svbrdf_metrics`) per lighting, per group and over all items.
 
-    Returns ``{"all": {metric: mean}, "<group>": {...}, "score": all-items rendering RMSE}``.
+    Returns ``{lighting: {"all": {metric: mean}, "<group>": {...}}, ..., "score": s}`` where ``s`` is
+    the mean over lightings of the all-items rendering RMSE (lower is better; ``best.pt`` follows it).
     """
     from .metrics import svbrdf_metrics
 
@@ -855,12 +859,25 @@ def evaluate_generator(generator: nn.Module, vset: ValidationSet, *, device: tor
     pred = torch.cat(preds)
     per_item = svbrdf_metrics(pred, vset.svbrdf)
     out: dict[str, Any] = {}
-    groups = ["all", *dict.fromkeys(vset.groups)]
-    for group in groups:
-        mask = torch.tensor([group == "all" or g == group for g in vset.groups], device=pred.device)
-        out[group] = {k: round(float(v[mask].float().nanmean()), 6) for k, v in per_item.items()}
-    out["score"] = out["all"]["rendering"]
+    for lighting in dict.fromkeys(vset.lightings):
+        table = {}
+        for group in ["all", *dict.fromkeys(g for g, li in zip(vset.groups, vset.lightings, strict=True)
+                                             if li == lighting)]:
+            mask = torch.tensor([li == lighting and (group == "all" or g == group)
+                                 for g, li in zip(vset.groups, vset.lightings, strict=True)], device=pred.device)
+            table[group] = {k: round(float(v[mask].float().nanmean()), 6) for k, v in per_item.items()}
+        out[lighting] = table
+    out["score"] = round(float(np.mean([out[li]["all"]["rendering"] for li in dict.fromkeys(vset.lightings)])), 6)
     return out
+
+
+def snapshot_indices(count: int, items: int) -> list[int]:
+    """``items`` indices spread evenly over ``count`` items (first and last included)."""
+    if items <= 0 or count == 0:
+        return []
+    if items >= count:
+        return list(range(count))
+    return sorted({round(i * (count - 1) / (items - 1)) for i in range(items)}) if items > 1 else [0]
 
 
 def _display(svbrdf: torch.Tensor) -> list[torch.Tensor]:

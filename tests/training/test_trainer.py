@@ -348,25 +348,28 @@ def test_bad_checkpoints_give_one_line_errors(tmp_path):
 
 def test_validation_metrics_and_contact_sheet(tmp_path):
     cfg = with_data(tmp_path / "data", steps=2, validation={"every": 2, "datasets": ["des19", "pbr"], "size": 64,
-                                                            "snapshot_items": 2})
+                                                            "snapshot_items": 3})
     trainer = Trainer(cfg, tmp_path / "run")
-    assert trainer.validation.names == ["des19/s1", "pbr/mat2"]
-    # des19 input = the first tile of the input strip (the authors' render), as stored.
+    assert trainer.validation.names == ["flash/des19/s1", "flash/pbr/mat2", "natural/des19/s1", "natural/pbr/mat2"]
+    # des19 under flash: the first tile of the input strip (the authors' render), as stored.
     spec_in = oiio.ImageInput.open(str(tmp_path / "data" / "des19" / "input" / "s1.png"))
     tile = spec_in.read_image(0, 0, 0, 3, "float")[:, :64]
     spec_in.close()
     assert np.allclose(trainer.validation.images[0].permute(1, 2, 0).numpy(), tile, atol=1e-6)
     trainer.run()
     metrics = load_checkpoint(tmp_path / "run" / "last.pt")["metrics"]
-    assert set(metrics) == {"all", "des19", "pbr", "score"}
-    for key in ("diffuse", "normal", "roughness", "specular", "rendering"):
-        assert 0.0 < metrics["all"][key] < 1.0
-    assert metrics["score"] == metrics["all"]["rendering"]
+    assert set(metrics) == {"flash", "natural", "score"}
+    for lighting in ("flash", "natural"):
+        assert set(metrics[lighting]) == {"all", "des19", "pbr"}
+        for key in ("diffuse", "normal", "roughness", "specular", "rendering"):
+            assert 0.0 < metrics[lighting]["all"][key] < 1.0
+    assert metrics["score"] == pytest.approx((metrics["flash"]["all"]["rendering"]
+                                              + metrics["natural"]["all"]["rendering"]) / 2, abs=1e-6)
     assert (tmp_path / "run" / "best.pt").is_file()
     sheet = oiio.ImageInput.open(str(tmp_path / "run" / "snapshots" / "step_0000002.png"))
     spec = sheet.spec()
     sheet.close()
-    assert (spec.width, spec.height) == (9 * 64, 2 * 64)  # input | 4 predicted | 4 true, per item
+    assert (spec.width, spec.height) == (9 * 64, 3 * 64)  # input | 4 predicted | 4 true, per item
     record = json.loads((tmp_path / "run" / "metrics.jsonl").read_text().splitlines()[-1])
     assert record["validation"]["score"] == metrics["score"]
 
