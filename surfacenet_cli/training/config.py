@@ -45,7 +45,8 @@ key                        meaning
 ``data.scenes``            keyword arguments of ``render.sample_scenes`` (e.g. natural_fraction)
 ``data.augment``           ``flip`` / ``rotate``: random flips and 90° turns of the material;
                            ``scale_range``: window side / crop side, log-uniform (zoom)
-``data.num_workers``       loader worker processes (0: in-process; best on a few CPU cores)
+``data.num_workers``       loader processes preparing maps and photo crops (0: in-process, best
+                           on a few CPU cores; rendering always runs on the training device)
 ``validation.*``           ``every`` (0 = off), ``datasets`` (split keys to validate on),
                            ``lightings`` (``flash``, ``natural``), ``seed`` (of our renders),
                            ``size`` (square size of validation inputs), ``max_items`` (per

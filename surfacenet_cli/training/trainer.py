@@ -32,7 +32,7 @@ import json
 import math
 import os
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -303,7 +303,12 @@ class DataStream:
                 out.append({"type": source.name, "weight": weight, "materials": len(source)})
         return {"sources": out, "real_photos": 0 if self.photos is None else len(self.photos.images)}
 
-    def batch(self, step: int, batch_size: int, real_batch_size: int) -> Batch:
+    def materials(self, step: int, batch_size: int, real_batch_size: int) -> dict[str, Any]:
+        """The CPU part of step ``step``'s batch: augmented maps and real-photo crops (no rendering).
+
+        Returns ``{"step", "svbrdf": (B, 10, c, c), "real": (Br, 3, c, c) or None, "names"}``,
+        a pure function of ``(seed, rank, step)`` (safe to compute in loader workers).
+        """
         from .datasets import augment
 
         for source in self.sources:
@@ -319,14 +324,54 @@ class DataStream:
                               scale_range=self.scale_range, flips=self.flips, rotations=self.rotations)
             samples.append(maps)
             names.append(source.names[k])
-        svbrdf = torch.stack(samples).to(self.device)
-        image = _render_inputs(svbrdf, step_generator(self.seed, step, self.rank, "scene"), self.scenes)
         real = None
         if self.photos is not None and real_batch_size > 0:
             rg = step_generator(self.seed, step, self.rank, "real")
             real = torch.stack([self.photos[int(torch.randint(_BIG, (), generator=rg))]["image"]
-                                for _ in range(real_batch_size)]).to(self.device)
-        return Batch(svbrdf=svbrdf, image=image, real=real, names=names)
+                                for _ in range(real_batch_size)])
+        return {"step": step, "svbrdf": torch.stack(samples), "real": real, "names": names}
+
+    def finish(self, part: Mapping[str, Any]) -> Batch:
+        """Move :meth:`materials`' output to the device and render its photos there."""
+        svbrdf = part["svbrdf"].to(self.device, non_blocking=True)
+        image = _render_inputs(svbrdf, step_generator(self.seed, part["step"], self.rank, "scene"), self.scenes)
+        real = None if part["real"] is None else part["real"].to(self.device, non_blocking=True)
+        return Batch(svbrdf=svbrdf, image=image, real=real, names=list(part["names"]))
+
+    def batch(self, step: int, batch_size: int, real_batch_size: int) -> Batch:
+        """Step ``step``'s batch on the device (see the class docstring)."""
+        return self.finish(self.materials(step, batch_size, real_batch_size))
+
+    def loader(self, start: int, end: int, batch_size: int, real_batch_size: int,
+               workers: int) -> Iterator[Batch]:
+        """Batches of steps ``start .. end - 1`` in order; ``workers`` > 0 prepares the CPU part in
+        that many loader processes (useful to feed a GPU; on a few CPU cores they compete with the
+        training step). The batches are the same with or without workers."""
+        if workers <= 0:
+            for step in range(start, end):
+                yield self.batch(step, batch_size, real_batch_size)
+            return
+        from torch.utils.data import DataLoader
+
+        steps = _Steps(self, start, end, batch_size, real_batch_size)
+        loader = DataLoader(steps, batch_size=None, shuffle=False, num_workers=workers,
+                            pin_memory=self.device.type == "cuda", prefetch_factor=2)
+        for part in loader:
+            yield self.finish(part)
+
+
+class _Steps(torch.utils.data.Dataset):
+    """Steps ``start .. end - 1`` as a map-style dataset of :meth:`DataStream.materials` parts."""
+
+    def __init__(self, stream: DataStream, start: int, end: int, batch_size: int, real_batch_size: int):
+        self.stream, self.start, self.end = stream, start, end
+        self.batch_size, self.real_batch_size = batch_size, real_batch_size
+
+    def __len__(self) -> int:
+        return max(0, self.end - self.start)
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        return self.stream.materials(self.start + index, self.batch_size, self.real_batch_size)
 
 
 def _render_inputs(svbrdf: torch.Tensor, g: torch.Generator, scenes: Mapping[str, Any]) -> torch.Tensor:
@@ -703,13 +748,16 @@ class Trainer:
         last_path: Path | None = None
         first_step = self.step
         session_start = time.perf_counter()
+        batches = self.data.loader(self.step, end, batch_size, self.real_batch,
+                                   int(self.config["data"].get("num_workers", 0)))
         while self.step < end:
             if ddp.any_flag(self._stop, self.dist, self.device):
                 interrupted = True
                 break
             t0 = time.perf_counter()
+            batch = next(batches)
+            data_seconds = time.perf_counter() - t0
             torch.manual_seed(derive_seed(self.seed, self.step, self.dist.rank, "torch"))
-            batch = self.data.batch(self.step, batch_size, self.real_batch)
             lr = self.set_lr(self.step)
             losses = self.train_step(batch)
             self.step += 1
@@ -723,12 +771,14 @@ class Trainer:
                 last_path = self.save("last.pt")
                 checkpoint = str(last_path)
             if main and (self.step % log_every == 0 or validation is not None or self.step == end):
-                record = {"step": self.step, "lr": lr, "seconds": round(seconds, 4), **losses}
+                record = {"step": self.step, "lr": lr, "seconds": round(seconds, 4),
+                          "data_seconds": round(data_seconds, 4), **losses}
                 if validation is not None:
                     record["validation"] = validation
                 _append_jsonl(self.run_dir / "metrics.jsonl", record)
             if on_step is not None and main:
                 on_step(StepReport(self.step, total, losses, lr, seconds, validation, checkpoint))
+        batches.close()  # shuts loader workers down when stopped early
         for module in (self.generator, self.discriminator):
             if module is not None:
                 ddp.broadcast_buffers(module, self.dist)

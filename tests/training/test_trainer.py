@@ -467,3 +467,14 @@ def test_ctrl_c_writes_a_checkpoint_and_exits_130(tmp_path):
     assert state["step"] >= 2
     steps = [json.loads(x)["step"] for x in log.read_text().splitlines()]
     assert steps[-1] == state["step"]
+
+
+def test_loader_workers_give_the_same_batches(tmp_path):
+    cfg = with_data(tmp_path / "data")
+    stream = Trainer(cfg, tmp_path / "run").data
+    inline = list(stream.loader(3, 6, 2, 2, workers=0))
+    workers = list(stream.loader(3, 6, 2, 2, workers=2))
+    assert len(inline) == len(workers) == 3
+    for a, b in zip(inline, workers, strict=True):
+        assert a.names == b.names
+        assert torch.equal(a.svbrdf, b.svbrdf) and torch.equal(a.image, b.image) and torch.equal(a.real, b.real)
