@@ -6,6 +6,10 @@ plus α·L_adv), both with Adam (lr 4e-5). ``--real`` adds the unlabeled-photo s
 batch of photos through the generator and the discriminator, adversarial term only). Inputs are
 random tensors: data loading and rendering are not timed. Prints a Markdown table.
 
+On a shared machine, use ``--threads 1`` when other processes keep the cores busy: OpenMP worker
+threads that spin-wait for a descheduled sibling make 2-thread steps several times slower than
+1-thread steps under oversubscription (measured: 42 s vs 7 s per compact step at load 7 on 2 cores).
+
     python benchmarks/bench_train.py [--configs compact,resnet50,paper] [--threads 2] [--steps 2]
 """
 
@@ -52,7 +56,7 @@ def train_step(gen, disc, opt_g, opt_d, photo, target, real_photo, *, bf16: bool
     opt_g.step()
 
 
-def bench(name: str, *, batch: int, size: int, steps: int, modes: list[str], real: bool,
+def bench(name: str, *, batch: int, size: int, steps: int, warmup: int, modes: list[str], real: bool,
           disc_config: dict) -> dict:
     torch.manual_seed(0)
     gen = build_generator({"name": name})
@@ -71,10 +75,10 @@ def bench(name: str, *, batch: int, size: int, steps: int, modes: list[str], rea
         target = gen(torch.rand(batch, 3, size, size) * 2 - 1)
     for mode in modes:
         times = []
-        for i in range(steps + 1):  # the first step warms up (allocations, oneDNN kernel choice)
+        for i in range(warmup + steps):  # warm-up steps: allocations, oneDNN kernel choice
             t0 = time.perf_counter()
             train_step(gen, disc, opt_g, opt_d, photo, target, real_photo, bf16=mode == "bf16")
-            if i:
+            if i >= warmup:
                 times.append(time.perf_counter() - t0)
         row[mode] = statistics.median(times)
         print(f"  {name} {mode}: {row[mode]:.2f} s/step", file=sys.stderr, flush=True)
@@ -87,7 +91,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--modes", default="fp32,bf16")
     parser.add_argument("--batch", type=int, default=6)
     parser.add_argument("--size", type=int, default=256)
-    parser.add_argument("--steps", type=int, default=2, help="timed steps after one warm-up step")
+    parser.add_argument("--steps", type=int, default=2, help="timed steps (median reported)")
+    parser.add_argument("--warmup", type=int, default=1, help="untimed steps first")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--real", action="store_true", help="include the unlabeled real-photo stream")
     parser.add_argument("--disc-base", type=int, default=64, help="patch discriminator base width")
@@ -101,12 +106,12 @@ def main(argv: list[str] | None = None) -> int:
     if not set(modes) <= {"fp32", "bf16"}:
         parser.error("--modes takes fp32 and/or bf16")
     disc_config = {"name": "patch", "base": args.disc_base}
-    rows = [bench(n, batch=args.batch, size=args.size, steps=args.steps, modes=modes, real=args.real,
-                  disc_config=disc_config) for n in names]
+    rows = [bench(n, batch=args.batch, size=args.size, steps=args.steps, warmup=args.warmup, modes=modes,
+                  real=args.real, disc_config=disc_config) for n in names]
     stream = "synthetic + real" if args.real else "synthetic"
     print(f"\nTraining step, batch {args.batch}, {args.size}², G + patch D (base {args.disc_base}, "
           f"{rows[0]['d_params'] / 1e6:.2f} M params) + losses, Adam; {stream} stream; "
-          f"{args.threads} threads; median of {args.steps} steps after 1 warm-up.\n")
+          f"{args.threads} threads; median of {args.steps} steps after {args.warmup} warm-up.\n")
     header = "| config | params (M) | GFLOPs / 256² fwd | " + " | ".join(f"{m} s/step" for m in modes) + " |"
     print(header)
     print("|" + "---|" * (3 + len(modes)))

@@ -202,3 +202,29 @@ def test_default_patch_discriminator_and_image_discriminator():
     with pytest.raises(ValueError, match="valid discriminators: patch, image"):
         build_discriminator("mystery")
     assert set(DISCRIMINATORS) == {"patch", "image"} and set(GENERATORS) >= {"paper", "resnet50", "compact"}
+
+
+def test_bench_train_step_updates_both_networks(capsys):
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_train.py"
+    spec = importlib.util.spec_from_file_location("bench_train", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    gen = build_generator({"name": "compact", "layers": [1, 1, 1, 1], "widths": [8, 8, 16, 16], "stem": 8,
+                           "aspp_channels": 16, "decoder_channels": [16, 8, 8]})
+    disc = build_discriminator({"name": "patch", "base": 8})
+    opt_g, opt_d = torch.optim.Adam(gen.parameters(), 1e-3), torch.optim.Adam(disc.parameters(), 1e-3)
+    before_g = [p.detach().clone() for p in gen.parameters()]
+    before_d = [p.detach().clone() for p in disc.parameters()]
+    photo = torch.rand(2, 3, 64, 64) * 2 - 1
+    with torch.no_grad():
+        target = gen(torch.rand(2, 3, 64, 64) * 2 - 1)
+    bench.train_step(gen, disc, opt_g, opt_d, photo, target, photo.flip(0), bf16=True)
+    # Not all: the convs feeding a zero-initialised residual BN get no gradient on the first step.
+    assert sum(not torch.equal(a, b) for a, b in zip(before_g, gen.parameters(), strict=True)) > len(before_g) // 2
+    assert sum(not torch.equal(a, b) for a, b in zip(before_d, disc.parameters(), strict=True)) > len(before_d) // 2
+    assert bench.main(["--configs", "compact", "--size", "64", "--batch", "1", "--steps", "1", "--warmup", "0",
+                       "--modes", "fp32", "--threads", "1", "--disc-base", "8"]) == 0
+    assert "| compact | 2.27 |" in capsys.readouterr().out
