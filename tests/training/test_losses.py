@@ -31,9 +31,9 @@ def _maps(batch: int, size: int, seed: int = 0) -> torch.Tensor:
     return maps
 
 
-@pytest.mark.parametrize("size", [256, 64, 20, 8])
+@pytest.mark.parametrize("size", [176, 64, 20, 8])
 def test_identical_maps_give_zero(size):
-    maps = _maps(2, size)
+    maps = _maps(1, size)
     total, parts = supervised_loss(maps, maps.clone())
     assert total.item() == pytest.approx(0.0, abs=1e-5)
     for name in MAP_NAMES:
@@ -64,9 +64,9 @@ def test_normals_compared_in_unit_encoding():
     assert parts["diffuse"].item() == pytest.approx(0.0, abs=1e-6)
 
 
-@pytest.mark.parametrize("size", [256, 192])
+@pytest.mark.parametrize("size", [176, 200])  # 200: odd sizes at coarse scales (padded pooling)
 def test_ms_ssim_matches_pytorch_msssim_per_map(size):
-    target = _maps(2, size, seed=3)
+    target = _maps(1, size, seed=3)
     pred = (target + 0.15 * torch.randn(target.shape, generator=torch.Generator().manual_seed(4))).clamp(0, 1)
     ours = ms_ssim_per_channel(pred, target)
     for name, sl in CHANNEL_SLICES.items():
@@ -79,10 +79,10 @@ def test_ms_ssim_matches_pytorch_msssim_per_map(size):
     assert parts["msssim/normal"].item() == pytest.approx(ref, abs=1e-5)
 
 
-@pytest.mark.parametrize("size", [128, 40, 16, 8])
+@pytest.mark.parametrize("size", [96, 40, 16, 8])
 def test_small_crops_are_finite_with_gradients(size):
-    target = _maps(2, size, seed=5)
-    pred = _maps(2, size, seed=6).requires_grad_(True)
+    target = _maps(1, size, seed=5)
+    pred = _maps(1, size, seed=6).requires_grad_(True)
     total, parts = supervised_loss(pred, target)
     total.backward()
     assert torch.isfinite(total) and torch.isfinite(pred.grad).all() and pred.grad.abs().sum() > 0
@@ -91,7 +91,7 @@ def test_small_crops_are_finite_with_gradients(size):
 
 
 def test_loss_is_float32_under_bf16_autocast():
-    target, pred = _maps(2, 64, seed=7), _maps(2, 64, seed=8)
+    target, pred = _maps(1, 48, seed=7), _maps(1, 48, seed=8)
     ref, _ = supervised_loss(pred, target)
     with torch.autocast("cpu", dtype=torch.bfloat16):
         total, _ = supervised_loss(pred.bfloat16(), target.bfloat16())

@@ -227,7 +227,6 @@ class SurfaceNetGenerator(nn.Module):
     def __init__(self, config: GeneratorConfig) -> None:
         super().__init__()
         self.config = dataclasses.replace(config, backbone_weights=None).to_dict()
-        self._cfg = config
         self.input_skips = config.input_skips
         self.learned = config.decoder == "learned"
         if config.input_norm == "imagenet":
