@@ -9,6 +9,7 @@ stderr). A second Ctrl-C aborts at once without writing a checkpoint.
 from __future__ import annotations
 
 import json
+import os
 import signal
 import sys
 from pathlib import Path
@@ -16,6 +17,10 @@ from pathlib import Path
 import click
 
 from ..errors import SurfaceNetError
+
+# Before torch loads OpenMP: idle OpenMP threads sleep instead of spinning. On a shared machine
+# with more busy threads than cores, spinning threads slowed a 2-thread training step 4x.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 __all__ = ["train"]
 

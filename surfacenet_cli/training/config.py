@@ -155,6 +155,10 @@ PRESETS: dict[str, dict[str, Any]] = {
         "batch_size": 6,
         "crop_size": 192,
         "device": "cpu",
+        # One torch thread plus one loader process (which also renders) on two cores: the next
+        # batch is made while the step runs, and nothing spins when other jobs share the cores
+        # (two torch threads were 2-10x slower per step than one on the loaded 2-core machine).
+        "num_threads": 1,
         "real_batch_size": 3,
         "generator": {"name": "compact"},
         # Half the paper's discriminator width: ~4x fewer D FLOPs, in proportion to the compact G.
@@ -169,6 +173,7 @@ PRESETS: dict[str, dict[str, Any]] = {
                 {"type": "deschaintre", "path": "des19/gt", "weight": 0.4, "split": "des19"},
             ],
             "scenes": {"natural_fraction": 0.3},
+            "num_workers": 1,
         },
         "validation": {"every": 500},
         "checkpoint": {"every": 100},

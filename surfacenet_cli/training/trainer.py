@@ -331,10 +331,19 @@ class DataStream:
                                 for _ in range(real_batch_size)])
         return {"step": step, "svbrdf": torch.stack(samples), "real": real, "names": names}
 
+    def render(self, part: dict[str, Any]) -> dict[str, Any]:
+        """Add the rendered photos (``image``) to a :meth:`materials` part, on its tensors' device."""
+        g = step_generator(self.seed, part["step"], self.rank, "scene")
+        return {**part, "image": _render_inputs(part["svbrdf"], g, self.scenes)}
+
     def finish(self, part: Mapping[str, Any]) -> Batch:
-        """Move :meth:`materials`' output to the device and render its photos there."""
+        """Move :meth:`materials`' output to the device and render its photos there (unless a
+        loader worker already rendered them on the CPU)."""
         svbrdf = part["svbrdf"].to(self.device, non_blocking=True)
-        image = _render_inputs(svbrdf, step_generator(self.seed, part["step"], self.rank, "scene"), self.scenes)
+        if part.get("image") is not None:
+            image = part["image"].to(self.device, non_blocking=True)
+        else:
+            image = self.render({**part, "svbrdf": svbrdf})["image"]
         real = None if part["real"] is None else part["real"].to(self.device, non_blocking=True)
         return Batch(svbrdf=svbrdf, image=image, real=real, names=list(part["names"]))
 
@@ -344,16 +353,19 @@ class DataStream:
 
     def loader(self, start: int, end: int, batch_size: int, real_batch_size: int,
                workers: int) -> Iterator[Batch]:
-        """Batches of steps ``start .. end - 1`` in order; ``workers`` > 0 prepares the CPU part in
-        that many loader processes (useful to feed a GPU; on a few CPU cores they compete with the
-        training step). The batches are the same with or without workers."""
+        """Batches of steps ``start .. end - 1`` in order.
+
+        ``workers`` > 0 prepares the CPU part in that many loader processes: for a GPU the maps and
+        crops (rendering stays on the GPU); for CPU training also the rendering, so that one worker
+        overlaps the next batch with the current step (worth it with a free core: ``--threads 1``
+        plus one worker on two cores). The batches are the same with or without workers."""
         if workers <= 0:
             for step in range(start, end):
                 yield self.batch(step, batch_size, real_batch_size)
             return
         from torch.utils.data import DataLoader
 
-        steps = _Steps(self, start, end, batch_size, real_batch_size)
+        steps = _Steps(self, start, end, batch_size, real_batch_size, render=self.device.type == "cpu")
         loader = DataLoader(steps, batch_size=None, shuffle=False, num_workers=workers,
                             pin_memory=self.device.type == "cuda", prefetch_factor=2)
         for part in loader:
@@ -363,15 +375,17 @@ class DataStream:
 class _Steps(torch.utils.data.Dataset):
     """Steps ``start .. end - 1`` as a map-style dataset of :meth:`DataStream.materials` parts."""
 
-    def __init__(self, stream: DataStream, start: int, end: int, batch_size: int, real_batch_size: int):
+    def __init__(self, stream: DataStream, start: int, end: int, batch_size: int, real_batch_size: int,
+                 render: bool):
         self.stream, self.start, self.end = stream, start, end
-        self.batch_size, self.real_batch_size = batch_size, real_batch_size
+        self.batch_size, self.real_batch_size, self.render = batch_size, real_batch_size, render
 
     def __len__(self) -> int:
         return max(0, self.end - self.start)
 
     def __getitem__(self, index: int) -> dict[str, Any]:
-        return self.stream.materials(self.start + index, self.batch_size, self.real_batch_size)
+        part = self.stream.materials(self.start + index, self.batch_size, self.real_batch_size)
+        return self.stream.render(part) if self.render else part
 
 
 def _render_inputs(svbrdf: torch.Tensor, g: torch.Generator, scenes: Mapping[str, Any]) -> torch.Tensor:
