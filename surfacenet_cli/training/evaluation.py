@@ -347,8 +347,8 @@ def _load_group(root: Path, names, group: str, lighting: str, seed: int, size: i
 
 def predict_maps(generator, photo: np.ndarray, *, tile: int | None = None, overlap: int | None = None,
                  batch: int = 1) -> dict[str, np.ndarray]:
-    """Run an ONNX generator on one photo through the capture path (tiling and blending as
-    ``surfacenet capture``).
+    """Run an ONNX generator on one photo exactly as ``surfacenet capture`` does
+    (:func:`surfacenet_cli.capture.estimate_maps`: same pre-processing, tiling and blending).
 
     Args:
         generator: :class:`surfacenet_cli.session.Generator` (from ``load_generator``).
@@ -357,22 +357,11 @@ def predict_maps(generator, photo: np.ndarray, *, tile: int | None = None, overl
     Returns:
         ``{map: (H, W, C) float32}`` in the conventions.
     """
-    from ..capture import tile_settings
-    from ..session import finish_maps, output_affine
-    from ..tiling import plan_tiles, tiled_inference
+    from ..capture import estimate_maps
 
     image = srgb_to_linear(np.clip(np.asarray(photo, dtype=np.float32), 0.0, 1.0)).astype(np.float32)
-    h, w = image.shape[:2]
-    tile_size, tile_overlap = tile_settings(generator, tile, overlap)
-    grid = plan_tiles(h, w, tile=tile_size, overlap=tile_overlap, multiple_of=generator.contract.input.multiple_of)
-    channels, scale, offset = output_affine(generator.contract, MAP_NAMES)
-
-    def infer(batch_in: np.ndarray) -> np.ndarray:
-        return generator.infer(batch_in)[:, channels] * scale[None, :, None, None] + offset[None, :, None, None]
-
-    generator.preprocess(image)
-    stack = tiled_inference(image, grid, infer, out_channels=len(channels), batch=batch)
-    return {name: np.array(v) for name, v in finish_maps(stack, MAP_NAMES).items()}
+    maps, _ = estimate_maps(generator, image, maps=MAP_NAMES, tile=tile, overlap=overlap, batch=batch)
+    return {name: np.array(v) for name, v in maps.items()}
 
 
 def load_predictions(folder: str | Path, name: str, size: tuple[int, int]) -> dict[str, np.ndarray]:
