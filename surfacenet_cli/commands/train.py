@@ -151,10 +151,13 @@ def _run(config: dict, out: Path, checkpoint: Path | None, init_from: str | None
             click.echo(f"step {report.step}/{report.total_steps} {text} lr={report.lr:.2e} "
                        f"{report.seconds:.2f}s/step", err=True)
         if report.validation is not None:
-            val = report.validation.get("all", {})
-            text = " ".join(f"{k}={val[k]:.4f}" for k in ("diffuse", "normal", "roughness", "specular", "rendering")
-                            if k in val)
-            message = f"validation @ {report.step}: {text}"
+            parts = []
+            for lighting, table in report.validation.items():
+                if isinstance(table, dict) and "all" in table:
+                    val = table["all"]
+                    keys = ("diffuse", "normal", "roughness", "specular", "rendering")
+                    parts.append(f"{lighting}: " + " ".join(f"{k}={val[k]:.4f}" for k in keys if k in val))
+            message = f"validation @ {report.step}: " + "; ".join(parts)
             bar.write(message, file=sys.stderr) if not bar.disable else (lines and click.echo(message, err=True))
 
     try:

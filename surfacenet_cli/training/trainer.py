@@ -367,9 +367,19 @@ class DataStream:
 
         steps = _Steps(self, start, end, batch_size, real_batch_size, render=self.device.type == "cpu")
         loader = DataLoader(steps, batch_size=None, shuffle=False, num_workers=workers,
-                            pin_memory=self.device.type == "cuda", prefetch_factor=2)
+                            pin_memory=self.device.type == "cuda", prefetch_factor=2,
+                            worker_init_fn=_ignore_stop_signals)
         for part in loader:
             yield self.finish(part)
+
+
+def _ignore_stop_signals(worker_id: int) -> None:
+    # Ctrl-C reaches the whole process group: the main process stops the run cleanly and ends
+    # its workers; a worker dying of the signal first would break the batch it is making.
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
 
 class _Steps(torch.utils.data.Dataset):
@@ -667,6 +677,7 @@ class Trainer:
             self.discriminator.train()
             self.opt_d.zero_grad(set_to_none=True)
             d_loss = self.discriminator_loss(batch, fwd)
+            self._check_finite("L_D", d_loss)
             d_loss.backward()
             self._clip(self.discriminator)
             self.opt_d.step()
@@ -677,6 +688,7 @@ class Trainer:
         # L = L_sup + α · mean over streams (a stream's term is ℓ(D(G(x)), real)).
         adv = torch.stack(streams).mean() if streams else l_sup.new_zeros(())
         total = l_sup + float(cfg["alpha"]) * adv
+        self._check_finite("L", total)
         total.backward()
         self._clip(self.generator)
         self.opt_g.step()
@@ -686,6 +698,12 @@ class Trainer:
             losses["adv"] = float(adv.detach())
         losses["total"] = float(total.detach())
         return losses
+
+    def _check_finite(self, name: str, value: torch.Tensor) -> None:
+        # Before any update, so that no checkpoint ever holds the diverged weights.
+        if not bool(torch.isfinite(value.detach())):
+            raise ModelError(f"training diverged at step {self.step + 1}: {name} is {float(value.detach())}; "
+                             f"{self.run_dir / 'last.pt'} holds the last checkpoint (try a lower optimizer.lr)")
 
     def _sup_only(self, batch: Batch, fwd: Mapping[str, torch.Tensor | None]) -> tuple[torch.Tensor, dict]:
         from .losses import supervised_loss
@@ -764,35 +782,37 @@ class Trainer:
         session_start = time.perf_counter()
         batches = self.data.loader(self.step, end, batch_size, self.real_batch,
                                    int(self.config["data"].get("num_workers", 0)))
-        while self.step < end:
-            if ddp.any_flag(self._stop, self.dist, self.device):
-                interrupted = True
-                break
-            t0 = time.perf_counter()
-            batch = next(batches)
-            data_seconds = time.perf_counter() - t0
-            torch.manual_seed(derive_seed(self.seed, self.step, self.dist.rank, "torch"))
-            lr = self.set_lr(self.step)
-            losses = self.train_step(batch)
-            self.step += 1
-            seconds = time.perf_counter() - t0
-            self.wall_seconds += seconds
-            validation = None
-            if main and self.validation is not None and (self.step % val_every == 0 or self.step == total):
-                validation = self.validate()
-            checkpoint = None
-            if main and ckpt_every > 0 and self.step % ckpt_every == 0 and self.step != end:
-                last_path = self.save("last.pt")
-                checkpoint = str(last_path)
-            if main and (self.step % log_every == 0 or validation is not None or self.step == end):
-                record = {"step": self.step, "lr": lr, "seconds": round(seconds, 4),
-                          "data_seconds": round(data_seconds, 4), **losses}
-                if validation is not None:
-                    record["validation"] = validation
-                _append_jsonl(self.run_dir / "metrics.jsonl", record)
-            if on_step is not None and main:
-                on_step(StepReport(self.step, total, losses, lr, seconds, validation, checkpoint))
-        batches.close()  # shuts loader workers down when stopped early
+        try:
+            while self.step < end:
+                if ddp.any_flag(self._stop, self.dist, self.device):
+                    interrupted = True
+                    break
+                t0 = time.perf_counter()
+                batch = next(batches)
+                data_seconds = time.perf_counter() - t0
+                torch.manual_seed(derive_seed(self.seed, self.step, self.dist.rank, "torch"))
+                lr = self.set_lr(self.step)
+                losses = self.train_step(batch)
+                self.step += 1
+                seconds = time.perf_counter() - t0
+                self.wall_seconds += seconds
+                validation = None
+                if main and self.validation is not None and (self.step % val_every == 0 or self.step == total):
+                    validation = self.validate()
+                checkpoint = None
+                if main and ckpt_every > 0 and self.step % ckpt_every == 0 and self.step != end:
+                    last_path = self.save("last.pt")
+                    checkpoint = str(last_path)
+                if main and (self.step % log_every == 0 or validation is not None or self.step == end):
+                    record = {"step": self.step, "lr": lr, "seconds": round(seconds, 4),
+                              "data_seconds": round(data_seconds, 4), **losses}
+                    if validation is not None:
+                        record["validation"] = validation
+                    _append_jsonl(self.run_dir / "metrics.jsonl", record)
+                if on_step is not None and main:
+                    on_step(StepReport(self.step, total, losses, lr, seconds, validation, checkpoint))
+        finally:
+            batches.close()  # shuts loader workers down (also on errors)
         for module in (self.generator, self.discriminator):
             if module is not None:
                 ddp.broadcast_buffers(module, self.dist)

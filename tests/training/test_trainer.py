@@ -448,9 +448,12 @@ def test_cli_trains_and_writes_a_checkpoint_export_can_read(tmp_path):
 def test_ctrl_c_writes_a_checkpoint_and_exits_130(tmp_path):
     out = tmp_path / "run"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    # A loader worker too: a terminal's Ctrl-C signals the whole process group, workers included.
     proc = subprocess.Popen([sys.executable, "-m", "surfacenet_cli", "train", "--preset", "tiny-test",
-                             "--steps", "100000", "--out", str(out), "--set", "checkpoint.every=1000000"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=REPO)
+                             "--steps", "100000", "--out", str(out), "--set", "checkpoint.every=1000000",
+                             "--set", "data.num_workers=1"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=REPO,
+                            start_new_session=True)
     log = out / "metrics.jsonl"
     deadline = time.monotonic() + 90
     while time.monotonic() < deadline and proc.poll() is None:
@@ -459,7 +462,7 @@ def test_ctrl_c_writes_a_checkpoint_and_exits_130(tmp_path):
         time.sleep(0.2)
     assert proc.poll() is None, proc.communicate()
     assert not (out / "last.pt").exists()  # checkpoint.every is huge: only the stop writes one
-    proc.send_signal(signal.SIGINT)
+    os.killpg(proc.pid, signal.SIGINT)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
     assert "Traceback" not in err
@@ -478,3 +481,21 @@ def test_loader_workers_give_the_same_batches(tmp_path):
     for a, b in zip(inline, workers, strict=True):
         assert a.names == b.names
         assert torch.equal(a.svbrdf, b.svbrdf) and torch.equal(a.image, b.image) and torch.equal(a.real, b.real)
+
+
+def test_divergence_stops_with_a_clear_error_and_keeps_the_checkpoint(tmp_path, monkeypatch):
+    trainer = Trainer(tiny(steps=4, checkpoint={"every": 1}), tmp_path / "run")
+    trainer.run(stop_at=2)
+    good = load_checkpoint(tmp_path / "run" / "last.pt")
+    real_step = Trainer.train_step
+
+    def poisoned(self, batch):
+        batch.svbrdf[:] = float("nan")
+        return real_step(self, batch)
+
+    monkeypatch.setattr(Trainer, "train_step", poisoned)
+    with pytest.raises(ModelError, match="training diverged at step 3: .* is nan"):
+        trainer.run()
+    after = load_checkpoint(tmp_path / "run" / "last.pt")
+    assert after["step"] == 2
+    assert all(torch.equal(v, after["generator"][k]) for k, v in good["generator"].items())
