@@ -4,7 +4,7 @@ One optimisation step (paper, Sec. 3.3)::
 
     synthetic batch: maps Y (B,10,c,c) -> rendered photo x (on the device) -> G(x) = Ŷ
     real batch:      unlabeled photos r (Br,3,c,c)                          -> G(r) = Ŷr
-    D step:  L_D = ½ [ℓ(D(Y), real) + ℓ(D([Ŷ, Ŷr]), fake)]            (fakes detached)
+    D step:  L_D = ℓ(D(Y), real) + ℓ(D([Ŷ, Ŷr]), fake)                 (fakes detached)
     G step:  L   = L_sup(Ŷ, Y) + α · ½ [ℓ(D(Ŷ), real) + ℓ(D(Ŷr), real)]
 
 ``ℓ`` is the log (paper) or least-squares GAN objective; real-photo outputs get only the
