@@ -21,14 +21,17 @@ __all__ = ["fidelity"]
               help="Adam steps of the per-image light fit.")
 @click.option("--size", type=click.IntRange(min=8), default=256, show_default=True,
               help="Comparison resolution (maps area-averaged to it).")
+@click.option("--ambient/--flash-only", default=None,
+              help="Also fit a distant ambient light per image (default: as the global convention says).")
 @click.option("--name", "names", multiple=True, help="Only these images (stem; repeatable).")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None,
               help="Also write the fits, their spread and the mean to this JSON file.")
 @click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True, help="Torch CPU threads.")
-def fidelity(data_dir: str, iterations: int, size: int, names: tuple[str, ...], json_path: str | None, threads: int) -> None:
-    """Fit, per des19 image, only the flash position and intensity under the global conventions;
-    print per-image RMSE (8-bit values in [0, 1]), the spread of the fitted lights, and the mean
-    RMSE on the last line."""
+def fidelity(data_dir: str, iterations: int, size: int, ambient: bool | None, names: tuple[str, ...], json_path: str | None, threads: int) -> None:
+    """Fit, per des19 image, only the lights' positions and intensities (the flash, and with
+    --ambient a distant light's direction and irradiance) under the global conventions; print
+    per-image RMSE (8-bit values in [0, 1]), the spread of the fitted lights, and the mean RMSE on
+    the last line."""
     from dataclasses import replace
 
     import torch
@@ -39,12 +42,17 @@ def fidelity(data_dir: str, iterations: int, size: int, names: tuple[str, ...], 
 
     def show(fit) -> None:
         x, y, z = fit.light
-        click.echo(f"{fit.name:32s} rmse {fit.rmse:.4f}  light ({x:+.3f}, {y:+.3f}, {z:.3f})  "
-                   f"intensity {fit.intensity:.2f}")
+        line = f"{fit.name:28s} rmse {fit.rmse:.4f}  flash ({x:+.3f}, {y:+.3f}, {z:.3f}) I {fit.intensity:6.2f}"
+        if fit.ambient is not None:
+            dx, dy, dz, e = fit.ambient
+            line += f"  ambient dir ({dx:+.2f}, {dy:+.2f}, {dz:.2f}) E {e:.3f}"
+        click.echo(line)
         sys.stdout.flush()
 
     try:
         convention = replace(DEFAULT_CONVENTION, size=size)
+        if ambient is not None:
+            convention = replace(convention, ambient=ambient)
         report = run_fidelity(data_dir, convention=convention, iterations=iterations, names=names or None,
                               progress=show)
     except SurfaceNetError as exc:
@@ -56,7 +64,8 @@ def fidelity(data_dir: str, iterations: int, size: int, names: tuple[str, ...], 
     if json_path:
         payload = {
             "mean_rmse": report.mean_rmse,
-            "fits": [{"name": f.name, "rmse": f.rmse, "light": list(f.light), "intensity": f.intensity}
+            "fits": [{"name": f.name, "rmse": f.rmse, "light": list(f.light), "intensity": f.intensity,
+                      "ambient": list(f.ambient) if f.ambient is not None else None}
                      for f in report.fits],
             "spread": spread,
             "convention": report.convention.__dict__,

@@ -47,8 +47,10 @@ __all__ = [
 
 #: Full field of view of the default camera; the patch fills the frame at distance 1/tan(fov/2).
 DEFAULT_FOV_DEG: float = 40.0
-#: Radiant intensity of the default flash (a mid-grey diffuse patch renders mid-grey).
-DEFAULT_FLASH_INTENSITY: float = 20.0
+#: ``ln(I / h²)`` of the des19 flashes (mean of the fits of ``surfacenet fidelity``, see FlashSpread).
+_FITTED_LOG_IRRADIANCE: float = 1.79
+#: Radiant intensity of the default flash: the fitted mean irradiance from the default camera height.
+DEFAULT_FLASH_INTENSITY: float = math.exp(_FITTED_LOG_IRRADIANCE) / math.tan(math.radians(DEFAULT_FOV_DEG) / 2) ** 2
 
 
 @dataclass(frozen=True)
@@ -266,23 +268,36 @@ class FlashSpread:
         height_ratio_mean, height_ratio_std: flash height / camera height.
         log_irradiance_mean, log_irradiance_std: ``ln(I / h²)``.
         fov_range_deg: uniform range of the full field of view.
-        camera_xy_std: camera jitter over the patch centre (normal, per axis).
+        camera_xy_mean, camera_xy_std: camera position over the patch (normal, per axis); the
+            flash moves with it (a phone held over different points of the patch).
         cone_exponent: flash cone exponent.
         disc_probability: chance of a disc flash (7 points) instead of a point.
         disc_radius: radius of the disc.
+        ambient_probability: chance of a distant "ambient" light besides the flash (the des19
+            renders have one): a directional light along ``normalize(u, v, 1)``, ``u, v ~ N(0, ambient_uv_std)``.
+        ambient_log_ratio_mean, ambient_log_ratio_std: ``ln(E_ambient / E_flash)``, irradiances
+            facing each light, ``E_flash = I / h²``.
     """
 
+    # Defaults: fitted to the 16 des19 reference renders by `surfacenet fidelity` (camera and flash
+    # move together over the patch; a distant ambient light in 10 of 16 images). Mean positions are
+    # centred and x/y pooled, since training flips and rotates the maps; see docs/readme/renderer.md.
     offset_xy_mean: tuple[float, float] = (0.0, 0.0)
-    offset_xy_std: tuple[float, float] = (0.08, 0.08)
-    height_ratio_mean: float = 1.0
-    height_ratio_std: float = 0.05
-    log_irradiance_mean: float = math.log(DEFAULT_FLASH_INTENSITY / camera_distance(DEFAULT_FOV_DEG) ** 2)
-    log_irradiance_std: float = 0.3
+    offset_xy_std: tuple[float, float] = (0.05, 0.05)
+    height_ratio_mean: float = 0.54
+    height_ratio_std: float = 0.16
+    log_irradiance_mean: float = _FITTED_LOG_IRRADIANCE
+    log_irradiance_std: float = 0.49
     fov_range_deg: tuple[float, float] = (35.0, 50.0)
-    camera_xy_std: float = 0.03
+    camera_xy_mean: tuple[float, float] = (0.0, 0.0)
+    camera_xy_std: float | tuple[float, float] = 0.30
     cone_exponent: float = 0.0
     disc_probability: float = 0.3
     disc_radius: float = 0.025
+    ambient_probability: float = 0.625
+    ambient_uv_std: float = 0.71
+    ambient_log_ratio_mean: float = -2.39
+    ambient_log_ratio_std: float = 1.23
 
 
 DEFAULT_FLASH_SPREAD = FlashSpread()
@@ -298,16 +313,16 @@ def _randn(shape: Sequence[int], g: torch.Generator | None) -> torch.Tensor:
 
 def _random_flash(b: int, g: torch.Generator | None, spread: FlashSpread, dev: torch.device) -> Scene:
     fov = spread.fov_range_deg[0] + (spread.fov_range_deg[1] - spread.fov_range_deg[0]) * _rand((b,), g)
-    cam_xy = _randn((b, 2), g) * spread.camera_xy_std
+    cam_xy = torch.tensor(spread.camera_xy_mean) + _randn((b, 2), g).cpu() * torch.as_tensor(spread.camera_xy_std)
     off_xy = torch.tensor(spread.offset_xy_mean) + _randn((b, 2), g) * torch.tensor(spread.offset_xy_std)
     dist = camera_distance(fov.cpu())
-    ratio = (spread.height_ratio_mean + spread.height_ratio_std * _randn((b,), g).cpu()).clamp(0.5, 1.5)
+    ratio = (spread.height_ratio_mean + spread.height_ratio_std * _randn((b,), g).cpu()).clamp(0.2, 1.5)
     height = dist.cpu() * ratio
     offset = torch.cat([off_xy.cpu(), (height - dist)[:, None]], 1)
     log_e = spread.log_irradiance_mean + spread.log_irradiance_std * _randn((b,), g).cpu()
     intensity = torch.exp(log_e) * height**2
     disc = bool((_rand((1,), g) < spread.disc_probability).item())
-    return flash_scene(
+    scene = flash_scene(
         b,
         camera_xy=cam_xy.cpu(),
         fov_deg=fov.cpu(),
@@ -316,7 +331,15 @@ def _random_flash(b: int, g: torch.Generator | None, spread: FlashSpread, dev: t
         cone_exponent=spread.cone_exponent,
         disc_points=7 if disc else 1,
         disc_radius=spread.disc_radius,
-    ).to(dev)
+    )
+    if spread.ambient_probability > 0:
+        uv = _randn((b, 2), g).cpu() * spread.ambient_uv_std
+        direction = torch.nn.functional.normalize(torch.cat([uv, torch.ones(b, 1)], 1), dim=1)
+        ratio = torch.exp(spread.ambient_log_ratio_mean + spread.ambient_log_ratio_std * _randn((b,), g).cpu())
+        on = (_rand((b,), g) < spread.ambient_probability).cpu()
+        irr = (torch.exp(log_e) * ratio * on)[:, None].expand(b, 3)
+        scene = replace(scene, dir_direction=direction[:, None], dir_irradiance=irr[:, None].clone())
+    return scene.to(dev)
 
 
 def _fibonacci_hemisphere(n: int) -> torch.Tensor:

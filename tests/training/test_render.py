@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -285,19 +286,31 @@ def test_natural_scenes_are_deterministic_per_seed_and_normalised():
 
 
 def test_sample_scenes_mix_and_determinism():
-    def draw(seed: int, frac: float) -> R.Scene:
-        return R.sample_scenes(8, generator=torch.Generator().manual_seed(seed), natural_fraction=frac)
+    def draw(seed: int, frac: float, spread: R.FlashSpread = R.DEFAULT_FLASH_SPREAD) -> R.Scene:
+        return R.sample_scenes(8, generator=torch.Generator().manual_seed(seed), natural_fraction=frac, spread=spread)
 
     a, b = draw(1, 0.5), draw(1, 0.5)
     assert torch.equal(a.light_pos, b.light_pos) and torch.equal(a.dir_irradiance, b.dir_irradiance)
-    flash = draw(2, 0.0)
-    assert flash.dir_direction.shape[1] == 0
+    no_ambient = replace(R.DEFAULT_FLASH_SPREAD, ambient_probability=0.0)
+    assert draw(2, 0.0, no_ambient).dir_direction.shape[1] == 0
+    with_ambient = draw(2, 0.0, replace(R.DEFAULT_FLASH_SPREAD, ambient_probability=1.0))
+    assert with_ambient.dir_direction.shape[1] == 1 and (with_ambient.dir_irradiance > 0).all()
     natural = draw(2, 1.0)
-    assert (natural.dir_irradiance.sum((1, 2)) > 0).all()
-    has_sky = a.dir_irradiance.sum((1, 2)) > 0
-    assert has_sky.any() and (~has_sky).any()
+    sky_lights = (natural.dir_irradiance.sum(-1) > 0).sum(1)
+    assert (sky_lights > 2).all()
+    mixed_sky = (a.dir_irradiance.sum(-1) > 0).sum(1) > 2
+    assert mixed_sky.any() and (~mixed_sky).any()
     with pytest.raises(ValueError, match="natural_fraction"):
         draw(0, 1.5)
+
+
+def test_ambient_light_follows_the_spread():
+    spread = replace(R.DEFAULT_FLASH_SPREAD, ambient_probability=1.0, ambient_log_ratio_mean=-2.0,
+                     ambient_log_ratio_std=0.0, log_irradiance_std=0.0)
+    s = R.sample_scenes(16, generator=torch.Generator().manual_seed(4), spread=spread)
+    e_flash = s.light_intensity.sum(1)[:, 1] / s.light_pos[:, 0, 2] ** 2
+    torch.testing.assert_close(s.dir_irradiance[:, 0, 1] / e_flash, torch.full((16,), math.exp(-2.0)), rtol=1e-4, atol=0)
+    torch.testing.assert_close(s.dir_direction.norm(dim=-1), torch.ones(16, 1))
 
 
 def test_sample_scenes_follow_the_spread():
