@@ -2,9 +2,10 @@
 
 The first 256² tile of each ``des19/input/NAME.png`` strip is the dataset authors' flash rendering
 of the material ``des19/gt/NAME.png`` (a 2048×512 strip [normal | diffuse | roughness | specular]).
-Per image only the flash **position and intensity** are fitted; everything else is the single
-global :class:`FidelityConvention` (how maps are decoded, the camera, the light model, the photo
-encoding). The mean RMSE over the images (8-bit values in [0, 1]) measures how close our renderer
+Per image only the lights' **positions and intensities** are fitted (the flash's position and
+intensity and, by default, a distant "ambient" light's direction and irradiance: the references
+show second highlights); everything else is the single global :class:`FidelityConvention` (how
+maps are decoded, the camera, the light model, the photo encoding). The mean RMSE over the images (8-bit values in [0, 1]) measures how close our renderer
 and conventions are to the authors'; the spread of the fitted lights is what training scenes are
 randomised over (:class:`surfacenet_cli.training.scenes.FlashSpread`).
 """
@@ -237,11 +238,13 @@ def fit_light(
     convention: FidelityConvention = DEFAULT_CONVENTION,
     iterations: int = 60,
 ) -> tuple[float, tuple[float, float, float], float]:
-    """Fit one flash (position, intensity) so that our render of ``svbrdf`` matches ``target``.
+    """Fit the flash (position, intensity) so that our render of ``svbrdf`` matches ``target``.
 
     Shapes: ``svbrdf`` ``(10, N, N)`` in the conventions, ``target`` ``(3, N, N)`` encoded values.
-    A coarse grid at N/4 (positions over the patch, heights, intensities) seeds Adam at N/2, then a
-    few Adam steps at N refine. Returns ``(rmse of the 8-bit render, (x, y, z), intensity)``.
+    A coarse grid at N/4 (positions over the patch, heights, intensities) seeds Adam at N/2; with
+    ``convention.ambient`` a grid over the distant light's direction and irradiance (and a dimmer
+    flash) seeds a second Adam run; a few Adam steps at N refine. Returns ``(rmse of the 8-bit
+    render, flash (x, y, z), flash intensity)`` (:func:`run_fidelity` also reports the ambient light).
     """
     fit = _fit(svbrdf, target, convention, iterations)
     return fit.rmse, fit.light, fit.intensity
