@@ -45,7 +45,7 @@ fidelity: install
 	$(BIN)/surfacenet fidelity --data $(DATA)/des19
 
 eval: install
-	$(BIN)/surfacenet eval --model $(MODEL) --split configs/split.json --data $(DATA)
+	$(BIN)/surfacenet eval --model $(MODEL) --split configs/split.json --data $(DATA) --lighting both --bars --json-out eval.json
 
 clean:
 	rm -rf $(VENV) demo_out .pytest_cache
