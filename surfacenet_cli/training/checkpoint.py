@@ -36,7 +36,7 @@ import torch
 
 from ..errors import ModelError
 
-__all__ = ["CHECKPOINT_FORMAT", "save_checkpoint", "load_checkpoint", "rng_state", "set_rng_state"]
+__all__ = ["CHECKPOINT_FORMAT", "save_checkpoint", "load_checkpoint", "slim_checkpoint", "rng_state", "set_rng_state"]
 
 CHECKPOINT_FORMAT = "surfacenet-checkpoint"
 
@@ -83,6 +83,20 @@ def load_checkpoint(path: str | Path, *, map_location: str | torch.device = "cpu
     if not isinstance(state, dict) or "generator" not in state or "generator_config" not in state:
         raise ModelError(f"{path}: not a surfacenet training checkpoint (no generator weights/config)")
     return state
+
+
+def slim_checkpoint(state: dict[str, Any]) -> dict[str, Any]:
+    """A copy of ``state`` without the optimizers' moment estimates, for committing to a repository.
+
+    Adam's two moments per parameter triple a checkpoint's size. A slim checkpoint keeps both
+    networks' weights, the step, RNG states, config and metrics, so ``surfacenet train --resume``
+    continues the same schedule and data stream; only Adam restarts its moment estimates (the
+    first steps after such a resume take bias-corrected, fresh-moment updates), so the weights
+    differ slightly from an uninterrupted run. ``optimizers`` is ``None`` in the result.
+    """
+    slim = dict(state)
+    slim["optimizers"] = None
+    return slim
 
 
 def rng_state(data_state: Any = None) -> dict[str, Any]:

@@ -568,9 +568,12 @@ class Trainer:
                     if state.get("discriminator") is None:
                         raise ModelError(f"{resume}: checkpoint has no discriminator to resume")
                     discriminator.load_state_dict(state["discriminator"])
-                self.opt_g.load_state_dict(state["optimizers"]["generator"])
-                if self.opt_d is not None:
-                    self.opt_d.load_state_dict(state["optimizers"]["discriminator"])
+                # A slim checkpoint (checkpoint.slim_checkpoint) has no optimizer state: Adam
+                # then starts fresh moment estimates, everything else resumes exactly.
+                if state.get("optimizers") is not None:
+                    self.opt_g.load_state_dict(state["optimizers"]["generator"])
+                    if self.opt_d is not None:
+                        self.opt_d.load_state_dict(state["optimizers"]["discriminator"])
             except (KeyError, RuntimeError, ValueError) as exc:
                 raise ModelError(f"{resume}: checkpoint does not match this run ({exc})") from None
             self.step = int(state["step"])

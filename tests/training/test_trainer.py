@@ -22,7 +22,7 @@ import torch
 
 from surfacenet_cli.errors import InputError, ModelError
 from surfacenet_cli.training import config as tc
-from surfacenet_cli.training.checkpoint import load_checkpoint, save_checkpoint
+from surfacenet_cli.training.checkpoint import load_checkpoint, save_checkpoint, slim_checkpoint
 from surfacenet_cli.training.trainer import ProceduralPool, Trainer, derive_seed, lr_factor
 
 REPO = Path(__file__).resolve().parents[2]
@@ -235,6 +235,24 @@ def test_resume_gives_the_same_weights_as_an_uninterrupted_run(tmp_path):
     # The interrupted run's log has every step once.
     steps = [json.loads(x)["step"] for x in (tmp_path / "split" / "metrics.jsonl").read_text().splitlines()]
     assert steps == list(range(1, 7))
+
+
+def test_slim_checkpoint_is_smaller_and_resumes_the_same_schedule(tmp_path):
+    cfg = with_data(tmp_path / "data", steps=4, checkpoint={"every": 100})
+    first = Trainer(cfg, tmp_path / "run")
+    first.run(stop_at=2)
+    full = load_checkpoint(tmp_path / "run" / "last.pt")
+    slim_path = save_checkpoint(slim_checkpoint(full), tmp_path / "slim.pt")
+    assert slim_path.stat().st_size < 0.6 * (tmp_path / "run" / "last.pt").stat().st_size
+    slim = load_checkpoint(slim_path)
+    assert slim["optimizers"] is None
+    assert all(torch.equal(slim["generator"][k], v) for k, v in full["generator"].items())
+    resumed = Trainer(cfg, tmp_path / "resumed", resume=slim_path)
+    assert resumed.step == 2
+    before = weights(resumed)
+    result = resumed.run()
+    assert result.step == 4
+    assert any(not torch.equal(before[k], v) for k, v in weights(resumed).items())
 
 
 def test_procedural_pool_is_a_function_of_the_step():
