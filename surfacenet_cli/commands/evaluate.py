@@ -14,6 +14,8 @@ from pathlib import Path
 
 import click
 
+from . import import_training
+
 _LIGHTING_CHOICES = ("flash", "natural", "both")
 
 
@@ -44,18 +46,6 @@ def _write_json_atomically(path: Path, doc: dict) -> None:
         except OSError:
             pass
         raise ImageWriteError(f"{path}: cannot write ({exc.strerror or exc})") from None
-
-
-def _training_module():
-    """The torch-side library behind this command, with a friendly message when torch is missing."""
-    import importlib
-
-    try:
-        return importlib.import_module("surfacenet_cli.training.evaluation")
-    except ModuleNotFoundError as exc:
-        if exc.name in ("torch", "pytorch_msssim"):
-            raise click.ClickException("'surfacenet eval' needs PyTorch: pip install 'surfacenet[train]'") from None
-        raise
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
@@ -120,7 +110,7 @@ def evaluate(data, split, subset, inputs, model, predictions, lighting, seed, si
         tqdm.write(f"warning: {message}", file=sys.stderr)
 
     try:
-        E = _training_module()
+        E = import_training("evaluation", "eval")
 
         if predictions is not None:
             source = {"predictions": str(predictions)}

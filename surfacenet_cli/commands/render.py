@@ -11,18 +11,7 @@ from pathlib import Path
 import click
 
 from ..conventions import NORMAL_CONVENTIONS
-
-
-def _training_module():
-    """The torch-side library behind this command, with a friendly message when torch is missing."""
-    import importlib
-
-    try:
-        return importlib.import_module("surfacenet_cli.training.preview")
-    except ModuleNotFoundError as exc:
-        if exc.name in ("torch", "pytorch_msssim"):
-            raise click.ClickException("'surfacenet render' needs PyTorch: pip install 'surfacenet[train]'") from None
-        raise
+from . import import_training
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
@@ -57,7 +46,7 @@ def render(maps, output, photo, size, flash, natural, seed, normal_convention) -
     try:
         from .. import io as sio
         from ..colorspace import linear_to_srgb
-        preview = _training_module()
+        preview = import_training("preview", "render")
 
         preview.check_output(output)
         material = preview.load_maps_for_preview(maps, normal_convention=normal_convention)
