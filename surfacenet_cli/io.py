@@ -617,6 +617,37 @@ def _check_target(path: str, fmt: FileFormat) -> str:
     return folder
 
 
+#: Rows encoded at a time by :func:`_encode_pixels`: the float temporaries of the encoding stay
+#: band-sized, so writing an 8192² map needs little more than its file-typed pixels.
+_ENCODE_BAND_ROWS = 256
+
+
+def _encode_pixels(target: str, map_name: str, values: np.ndarray, file_format: FileFormat,
+                   normal_convention: str) -> tuple[np.ndarray, str]:
+    """File pixels ``(H, W, C)`` (uint8/uint16 codes or float32) of one map, encoded band by band."""
+    spec = map_spec(map_name)
+    src = np.asarray(values)
+    if src.ndim == 2 and spec.channels == 1:
+        src = src[:, :, None]
+    if src.ndim != 3 or src.shape[2] != spec.channels:
+        raise ValueError(f"{map_name} map must be (H, W, {spec.channels}), got shape {np.shape(values)}")
+    dtype = file_format.pixel_type if file_format.integer else "float32"
+    pixels = np.empty(src.shape, dtype=dtype)
+    encoding = spec.integer_encoding if file_format.integer else spec.float_encoding
+    for top in range(0, src.shape[0], _ENCODE_BAND_ROWS):
+        band = slice(top, top + _ENCODE_BAND_ROWS)
+        file_values, encoding = encode_map(map_name, src[band], integer=file_format.integer,
+                                           normal_convention=normal_convention)
+        bad = int(np.count_nonzero(~np.isfinite(file_values)))
+        if bad:
+            raise ImageWriteError(f"{target}: {map_name} map has NaN or infinite values; not written")
+        if file_format.integer:
+            pixels[band] = np.rint(file_values * file_format.max_code)
+        else:
+            pixels[band] = file_values
+    return pixels, encoding
+
+
 def write_map(path: str | os.PathLike, map_name: str, values: np.ndarray, *, fmt: str,
               normal_convention: str = DEFAULT_NORMAL_CONVENTION,
               metadata: Mapping[str, Any] | None = None) -> None:
@@ -647,14 +678,10 @@ def write_map(path: str | os.PathLike, map_name: str, values: np.ndarray, *, fmt
     """
     target = os.fspath(path)
     file_format = get_format(fmt)
-    file_values, encoding = encode_map(map_name, values, integer=file_format.integer,
-                                       normal_convention=normal_convention)
-    bad = int(np.count_nonzero(~np.isfinite(file_values)))
-    if bad:
-        raise ImageWriteError(f"{target}: {map_name} map has {bad} NaN or infinite values; not written")
+    pixels, encoding = _encode_pixels(target, map_name, values, file_format, normal_convention)
     folder = _check_target(target, file_format)
 
-    h, w, c = file_values.shape
+    h, w, c = pixels.shape
     spec = oiio.ImageSpec(w, h, c, file_format.pixel_type)
     if c == 1:
         spec.channelnames = ("Y",)
@@ -667,11 +694,6 @@ def write_map(path: str | os.PathLike, map_name: str, values: np.ndarray, *, fmt
     if not file_format.custom_metadata:
         own = {k: v for k, v in attrs.items() if k.startswith("surfacenet:")}
         spec.attribute("ImageDescription", json.dumps({"surfacenet": own}, sort_keys=True))
-
-    if file_format.integer:
-        pixels = np.rint(file_values * file_format.max_code).astype(file_format.pixel_type, order="C")
-    else:
-        pixels = np.ascontiguousarray(file_values)
 
     name = os.path.basename(target)
     ext = os.path.splitext(name)[1]
