@@ -8,11 +8,10 @@ code raises :class:`~surfacenet_cli.errors.SurfaceNetError` and never prints.
 
 from __future__ import annotations
 
-import importlib
-
 import click
 
 from . import __version__
+from .commands import import_for_command
 
 #: command name -> "module:attribute" of its click command.
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -37,14 +36,7 @@ class LazyGroup(click.Group):
             return None
         target, _ = COMMANDS[cmd_name]
         module_name, attr = target.split(":")
-        try:
-            module = importlib.import_module(module_name)
-        except ModuleNotFoundError as exc:
-            if exc.name in ("torch", "pytorch_msssim"):
-                raise click.ClickException(
-                    f"'surfacenet {cmd_name}' needs PyTorch: pip install 'surfacenet[train]'"
-                ) from None
-            raise
+        module = import_for_command(module_name, cmd_name)
         return getattr(module, attr)
 
     def format_commands(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:

@@ -41,7 +41,7 @@ import re
 import secrets
 import sys
 import threading
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
@@ -76,6 +76,7 @@ __all__ = [
     "encode_map",
     "decode_map",
     "write_map",
+    "atomic_write",
     "read_map",
 ]
 
@@ -648,6 +649,39 @@ def _encode_pixels(target: str, map_name: str, values: np.ndarray, file_format: 
     return pixels, encoding
 
 
+def atomic_write(target: str | os.PathLike, write: Callable[[str], None]) -> None:
+    """Write a file so that no reader ever sees it partial: ``write(temp)`` fills a hidden temporary
+    file in the target's folder (same extension, so format-guessing writers pick the right one),
+    which is synced and renamed over ``target``.
+
+    Raises:
+        ImageWriteError: ``write`` raised an OSError, or the rename failed; names ``target``. The
+            temporary file is removed and an existing ``target`` is left untouched.
+    """
+    target = os.fspath(target)
+    folder = os.path.dirname(target) or "."
+    name = os.path.basename(target)
+    # Same folder, hence same filesystem: os.replace is atomic.
+    temp = os.path.join(folder, f".{name}.tmp-{secrets.token_hex(4)}{os.path.splitext(name)[1]}")
+    try:
+        write(temp)
+        _fsync(temp)
+        os.replace(temp, target)
+    except BaseException as exc:
+        try:
+            os.remove(temp)
+        except OSError:
+            pass
+        if isinstance(exc, OSError):
+            reason = exc.strerror or str(exc) or type(exc).__name__
+            raise ImageWriteError(f"{target}: cannot write ({_one_line(reason)})") from None
+        raise
+    try:
+        _fsync(folder, directory=True)
+    except OSError:
+        pass  # some filesystems refuse to fsync folders; the file itself is complete
+
+
 def write_map(path: str | os.PathLike, map_name: str, values: np.ndarray, *, fmt: str,
               normal_convention: str = DEFAULT_NORMAL_CONVENTION,
               metadata: Mapping[str, Any] | None = None) -> None:
@@ -679,7 +713,7 @@ def write_map(path: str | os.PathLike, map_name: str, values: np.ndarray, *, fmt
     target = os.fspath(path)
     file_format = get_format(fmt)
     pixels, encoding = _encode_pixels(target, map_name, values, file_format, normal_convention)
-    folder = _check_target(target, file_format)
+    _check_target(target, file_format)
 
     h, w, c = pixels.shape
     spec = oiio.ImageSpec(w, h, c, file_format.pixel_type)
@@ -695,28 +729,7 @@ def write_map(path: str | os.PathLike, map_name: str, values: np.ndarray, *, fmt
         own = {k: v for k, v in attrs.items() if k.startswith("surfacenet:")}
         spec.attribute("ImageDescription", json.dumps({"surfacenet": own}, sort_keys=True))
 
-    name = os.path.basename(target)
-    ext = os.path.splitext(name)[1]
-    # Hidden, unique, in the target folder (same filesystem, so os.replace is atomic); the real
-    # extension stays last so that tools (and OIIO) recognise the format.
-    temp = os.path.join(folder, f".{name}.tmp-{secrets.token_hex(4)}{ext}")
-    try:
-        _write_pixels(temp, pixels, spec, file_format.writer)
-        _fsync(temp)
-        os.replace(temp, target)
-    except BaseException as exc:
-        try:
-            os.remove(temp)
-        except OSError:
-            pass
-        if isinstance(exc, OSError):
-            reason = exc.strerror or str(exc) or type(exc).__name__
-            raise ImageWriteError(f"{target}: cannot write ({_one_line(reason)})") from None
-        raise
-    try:
-        _fsync(folder, directory=True)
-    except OSError:
-        pass  # some filesystems refuse to fsync folders; the file itself is complete
+    atomic_write(target, lambda temp: _write_pixels(temp, pixels, spec, file_format.writer))
 
 
 def read_map(path: str | os.PathLike, map_name: str, *,

@@ -7,8 +7,6 @@ Exit codes: 0 done (and, with ``--bars``, every bar passed); 1 an error, or a ba
 from __future__ import annotations
 
 import json
-import os
-import secrets
 import sys
 from pathlib import Path
 
@@ -31,21 +29,14 @@ def _finite_or_none(value):
 
 
 def _write_json_atomically(path: Path, doc: dict) -> None:
-    from ..errors import ImageWriteError
+    from ..io import atomic_write
 
-    folder = path.parent if str(path.parent) else Path(".")
-    temp = folder / f".{path.name}.tmp-{secrets.token_hex(4)}"
-    try:
+    def write(temp: str) -> None:
         with open(temp, "w", encoding="utf-8") as f:
             json.dump(_finite_or_none(doc), f, indent=1, allow_nan=False)
             f.write("\n")
-        os.replace(temp, path)
-    except OSError as exc:
-        try:
-            temp.unlink()
-        except OSError:
-            pass
-        raise ImageWriteError(f"{path}: cannot write ({exc.strerror or exc})") from None
+
+    atomic_write(path, write)
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})

@@ -13,7 +13,6 @@ quadrants) or the first ``flash`` of them; natural renders are drawn from ``seed
 from __future__ import annotations
 
 import os
-import secrets
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -23,6 +22,7 @@ import torch
 from ..colorspace import linear_to_srgb
 from ..conventions import MAP_NAMES
 from ..errors import DatasetError, ImageWriteError
+from ..io import atomic_write
 from . import render as _render
 from .evaluation import resize_maps
 from .materials import IMAGE_EXTENSIONS, MaterialSample, load_material, load_named_files, stack_maps
@@ -161,24 +161,19 @@ def write_png(path: str | Path, srgb: np.ndarray) -> None:
     import OpenImageIO as oiio
 
     path = Path(path)
-    folder = check_output(path)
+    check_output(path)
     codes = np.round(np.clip(srgb, 0.0, 1.0) * 255.0).astype(np.uint8)
-    temp = folder / f".{path.name}.tmp-{secrets.token_hex(4)}.png"
     spec = oiio.ImageSpec(codes.shape[1], codes.shape[0], codes.shape[2], "uint8")
     spec.attribute("oiio:ColorSpace", "sRGB")
-    try:
-        out = oiio.ImageOutput.create(str(temp))
-        if out is None or not out.open(str(temp), spec):
+
+    def write(temp: str) -> None:
+        out = oiio.ImageOutput.create(temp)
+        if out is None or not out.open(temp, spec):
             raise OSError(oiio.geterror() or "cannot open for writing")
         ok = out.write_image(codes)
         error = out.geterror()
         out.close()
         if not ok:
             raise OSError(error or "write failed")
-        os.replace(temp, path)
-    except OSError as exc:
-        try:
-            temp.unlink()
-        except OSError:
-            pass
-        raise ImageWriteError(f"{path}: cannot write ({exc.strerror or exc})") from None
+
+    atomic_write(path, write)
