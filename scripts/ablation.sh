@@ -2,22 +2,26 @@
 # The paper's Table 4 loss ablation at an equal, small budget (docs/ablation.md).
 # Four runs of the compact generator from scratch, same seed, data, schedule and steps; only the
 # loss differs. Then each is exported and evaluated on the validation split (flash light).
-#   STEPS=600 bash scripts/ablation.sh        # about 4 x 15 min on 2 CPU cores
+#   STEPS=800 bash scripts/ablation.sh        # about 4 x 20 min on one CPU core
+# ALPHA (default 0.015, the shipped model's) weights the adversarial rows; ALPHA=0.2 is the paper's.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-STEPS=${STEPS:-600}
+STEPS=${STEPS:-800}
+ALPHA=${ALPHA:-0.015}
 OUT=${OUT:-runs/ablation}
 BIN=.venv/bin
-common=(--preset compact-cpu --steps "$STEPS" --seed 0 -q
+common=(--preset compact-cpu --steps "$STEPS" --seed 0 -q --threads 1
         --set crop_size=128 --set validation.every=0 --set loss.adversarial_start=0
-        --set schedule.warmup_steps=50)
+        --set schedule.warmup_steps=50 --set loss.alpha="$ALPHA" --set data.num_workers=0)
 declare -A variants=(
   [L1]="--set loss.beta=0 --set loss.adversarial=false"
   [Lsup]="--set loss.adversarial=false"
   [L_synth]="--set loss.real_stream=false"
   [L_real]=""
 )
-for name in L1 Lsup L_synth L_real; do
+# The two rows the bar compares first; a finished run (eval.json present) is not repeated.
+for name in ${ROWS:-Lsup L_real L_synth L1}; do
+  [[ -f "$OUT/$name/eval.json" ]] && continue
   # shellcheck disable=SC2086
   $BIN/surfacenet train "${common[@]}" -o "$OUT/$name" ${variants[$name]}
   $BIN/surfacenet export "$OUT/$name/last.pt" -o "$OUT/$name/model.onnx"

@@ -66,7 +66,7 @@ def train(config_file: str | None, preset_name: str | None, run_dir: str | None,
 
     Works under torchrun for several GPUs or machines (rank 0 writes checkpoints and logs).
     """
-    from ..training.config import apply_overrides, load_config, validate
+    from ..training.config import DEFAULTS, apply_overrides, load_config, merge, validate
 
     extra = list(overrides)
     for key, value in (("steps", steps), ("seed", seed), ("precision", precision), ("num_threads", threads)):
@@ -82,7 +82,8 @@ def train(config_file: str | None, preset_name: str | None, run_dir: str | None,
             from ..training.checkpoint import load_checkpoint
 
             saved = load_checkpoint(checkpoint)
-            config = validate(apply_overrides(saved["config"], extra))
+            # Over the defaults, so that keys added since the checkpoint was written take theirs.
+            config = validate(apply_overrides(merge(DEFAULTS, saved["config"]), extra))
         else:
             if config_file is None and preset_name is None:
                 preset_name = "compact-cpu"

@@ -24,6 +24,7 @@ key                        meaning
                            ``with_image``: the discriminator also sees the input photo)
 ``loss.alpha``             weight of the adversarial term (paper 0.2)
 ``loss.beta``              weight of 1 - MS-SSIM in L_sup (paper 0.84)
+``loss.map_weights``       weight of each map's term in L_sup, ``{map: w}`` (paper: all 1)
 ``loss.gan``               ``standard`` (the paper's log loss) or ``lsgan`` (the authors' code)
 ``loss.adversarial``       adversarial term on/off (off: L_sup only, no discriminator)
 ``loss.real_stream``       adversarial term also on outputs for unlabeled real photos
@@ -65,6 +66,7 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
+from ..conventions import MAP_NAMES
 from ..errors import InputError
 
 __all__ = [
@@ -97,6 +99,7 @@ DEFAULTS: dict[str, Any] = {
     "loss": {
         "alpha": 0.2,
         "beta": 0.84,
+        "map_weights": {"diffuse": 1.0, "normal": 1.0, "roughness": 1.0, "specular": 1.0},
         "gan": "standard",
         "adversarial": True,
         "real_stream": True,
@@ -293,6 +296,11 @@ def validate(config: Mapping[str, Any]) -> dict[str, Any]:
             raise InputError(f"config data.sources[{i}] ({source['type']}) needs a path")
     if sum(float(s.get("weight", 1.0)) for s in sources) <= 0:
         raise InputError("config data.sources weights sum to 0")
+    weights = config["loss"].get("map_weights") or {}
+    if not isinstance(weights, Mapping) or set(weights) - set(MAP_NAMES) or any(
+            not isinstance(w, (int, float)) or w < 0 for w in weights.values()):
+        raise InputError(f"config loss.map_weights must map some of {', '.join(MAP_NAMES)} to weights >= 0; "
+                         f"got {weights!r}")
     bad = [x for x in config["validation"]["lightings"] if x not in _LIGHTINGS]
     if bad:
         raise InputError(f"config validation.lightings must be among {', '.join(_LIGHTINGS)}; got {bad}")

@@ -21,7 +21,7 @@ All losses are computed in float32 with autocast disabled, whatever the caller's
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import torch
@@ -112,16 +112,24 @@ def ms_ssim_map(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     return ms_ssim_per_channel(x, y).mean()
 
 
-def supervised_loss(pred: torch.Tensor, target: torch.Tensor, *, beta: float = BETA
+def supervised_loss(pred: torch.Tensor, target: torch.Tensor, *, beta: float = BETA,
+                    weights: Mapping[str, float] | None = None
                     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """``Σ_maps [L1 + β·(1 − MS-SSIM)]`` on the [0, 1] encodings.
+    """``Σ_maps w_map·[L1 + β·(1 − MS-SSIM)]`` on the [0, 1] encodings.
 
     Shape:
         pred, target: ``(B, 10, H, W)`` in the conventions (float, any dtype).
+    Args:
+        weights: ``{map name: w_map}``; maps left out weigh 1 (the paper: every weight 1).
     Returns:
         ``(total, parts)``: ``total`` a float32 scalar with gradient; ``parts`` maps each map name
-        to its detached term and ``l1/<map>`` / ``msssim/<map>`` to the L1 and MS-SSIM values.
+        to its detached, unweighted term and ``l1/<map>`` / ``msssim/<map>`` to the L1 and
+        MS-SSIM values.
     """
+    weights = dict(weights or {})
+    unknown = sorted(set(weights) - set(MAP_NAMES))
+    if unknown:
+        raise ValueError(f"unknown map weight(s) {', '.join(unknown)}; maps: {', '.join(MAP_NAMES)}")
     if pred.shape != target.shape or pred.ndim != 4 or pred.shape[1] != TOTAL_CHANNELS:
         raise ValueError(f"pred and target must both be (B, {TOTAL_CHANNELS}, H, W), got "
                          f"{tuple(pred.shape)} and {tuple(target.shape)}")
@@ -138,7 +146,7 @@ def supervised_loss(pred: torch.Tensor, target: torch.Tensor, *, beta: float = B
             l1 = F.l1_loss(p[:, sl], t[:, sl])
             sim = sims[:, sl].mean()
             term = l1 + beta * (1.0 - sim)
-            total = total + term
+            total = total + float(weights.get(name, 1.0)) * term
             parts[name] = term.detach()
             parts[f"l1/{name}"] = l1.detach()
             parts[f"msssim/{name}"] = sim.detach()

@@ -651,7 +651,8 @@ class Trainer:
         from .losses import adversarial_loss, supervised_loss
 
         cfg = self.config["loss"]
-        l_sup, parts = supervised_loss(fwd["pred"], batch.svbrdf, beta=float(cfg["beta"]))
+        l_sup, parts = supervised_loss(fwd["pred"], batch.svbrdf, beta=float(cfg["beta"]),
+                                       weights=cfg.get("map_weights"))
         terms: dict[str, torch.Tensor] = {f"sup_{k}": v for k, v in parts.items() if "/" not in k}
         if self.discriminator is not None:
             objective = adversarial_loss(cfg["gan"])
@@ -711,7 +712,9 @@ class Trainer:
     def _sup_only(self, batch: Batch, fwd: Mapping[str, torch.Tensor | None]) -> tuple[torch.Tensor, dict]:
         from .losses import supervised_loss
 
-        l_sup, parts = supervised_loss(fwd["pred"], batch.svbrdf, beta=float(self.config["loss"]["beta"]))
+        cfg = self.config["loss"]
+        l_sup, parts = supervised_loss(fwd["pred"], batch.svbrdf, beta=float(cfg["beta"]),
+                                       weights=cfg.get("map_weights"))
         return l_sup, {f"sup_{k}": v for k, v in parts.items() if "/" not in k}
 
     def set_lr(self, step: int) -> float:

@@ -146,3 +146,27 @@ def test_generator_loss_combines_streams_and_reaches_both():
     assert synthetic.grad.abs().sum() > 0 and real.grad.abs().sum() > 0 and sup.grad.item() == 1.0
     only_sup, zero = generator_loss(sup, [], alpha=0.2)
     assert only_sup is sup and zero.item() == 0.0
+
+
+def test_map_weights_scale_each_map_term():
+    target, pred = _maps(2, 64, seed=3), _maps(2, 64, seed=4)
+    plain, parts = supervised_loss(pred, target)
+    weights = {"normal": 4.0, "specular": 0.0}
+    weighted, weighted_parts = supervised_loss(pred, target, weights=weights)
+    expected = sum(weights.get(m, 1.0) * parts[m].item() for m in MAP_NAMES)
+    assert weighted.item() == pytest.approx(expected, rel=1e-6)
+    assert weighted.item() != pytest.approx(plain.item(), rel=1e-3)
+    for m in MAP_NAMES:  # the reported parts stay unweighted, comparable across runs
+        assert weighted_parts[m].item() == pytest.approx(parts[m].item(), rel=1e-6)
+    pred.requires_grad_(True)
+    total, _ = supervised_loss(pred, target, weights={"normal": 0.0, "diffuse": 0.0, "roughness": 0.0})
+    total.backward()
+    grad = pred.grad.abs().sum(dim=(0, 2, 3))
+    assert float(grad[CHANNEL_SLICES["specular"]].min()) > 0
+    assert float(grad[: CHANNEL_SLICES["specular"].start].max()) == 0.0
+
+
+def test_unknown_map_weight_raises():
+    maps = _maps(1, 32)
+    with pytest.raises(ValueError, match="unknown map weight.*albedo"):
+        supervised_loss(maps, maps, weights={"albedo": 2.0})

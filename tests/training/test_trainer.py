@@ -424,6 +424,16 @@ def test_config_errors_and_overrides(tmp_path):
     assert cfg["generator"]["name"] == "compact" and cfg["data"]["sources"] == [{"type": "procedural"}]
     (tmp_path / "c.json").write_text(json.dumps({"preset": "tiny-test", "steps": 7}))
     assert tc.load_config(tmp_path / "c.json")["steps"] == 7
+    cfg = tc.load_config(preset_name="tiny-test", overrides=["loss.map_weights.normal=4"])
+    assert cfg["loss"]["map_weights"] == {"diffuse": 1.0, "normal": 4, "roughness": 1.0, "specular": 1.0}
+    with pytest.raises(InputError, match="unknown config key 'loss.map_weights.albedo'"):
+        tc.load_config(preset_name="tiny-test", overrides=['loss.map_weights={"albedo": 1}'])
+    with pytest.raises(InputError, match="loss.map_weights must map some of diffuse, normal.*-1"):
+        tc.load_config(preset_name="tiny-test", overrides=["loss.map_weights.normal=-1"])
+    odd = tc.preset("tiny-test")
+    odd["loss"]["map_weights"] = {"albedo": 1.0}
+    with pytest.raises(InputError, match="loss.map_weights must map"):
+        tc.validate(odd)
     (tmp_path / "bad.json").write_text("{")
     with pytest.raises(InputError, match="bad.json: not valid JSON"):
         tc.load_config(tmp_path / "bad.json")
@@ -452,6 +462,16 @@ def test_cli_trains_and_writes_a_checkpoint_export_can_read(tmp_path):
     result = runner.invoke(main, ["train", "--resume", "--out", str(out), "--steps", "5", "-q"])
     assert result.exit_code == 0, result.output
     assert load_checkpoint(out / "last.pt")["step"] == 5
+    # A checkpoint written before a config key existed resumes with the key's default, and the
+    # key can be changed on resume.
+    state = load_checkpoint(out / "last.pt")
+    del state["config"]["loss"]["map_weights"]
+    save_checkpoint(state, tmp_path / "old.pt")
+    result = runner.invoke(main, ["train", "--resume", str(tmp_path / "old.pt"), "--out", str(tmp_path / "old"),
+                                  "--steps", "6", "--set", "loss.map_weights.normal=2", "-q"])
+    assert result.exit_code == 0, result.output
+    resumed = load_checkpoint(tmp_path / "old" / "last.pt")
+    assert resumed["step"] == 6 and resumed["config"]["loss"]["map_weights"]["normal"] == 2
     result = runner.invoke(main, ["train", "--preset", "tiny-test", "--set", "loss.alpah=1", "--out", str(out)])
     assert result.exit_code == 1 and "unknown config key 'loss.alpah'" in result.output
     assert "Traceback" not in result.output
