@@ -117,3 +117,28 @@ def set_rng_state(state: dict[str, Any]) -> None:
     torch.set_rng_state(state["torch"])
     if state.get("cuda") is not None and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def without_image_pooling(state: dict[str, Any]) -> dict[str, Any]:
+    """A slim copy of a training checkpoint whose generator has ASPP image pooling, without it.
+
+    The generator's weights lose the pooling branch (:func:`.networks.aspp.drop_image_pooling`),
+    its ``generator_config`` and the run config's ``generator`` get ``aspp_image_pooling: false``,
+    and the optimizers are dropped (their moments no longer match the parameters); the
+    discriminator, step, schedule and RNG carry over, so ``--resume`` continues the run.
+
+    Raises:
+        ModelError: the generator has no image-pooling branch.
+    """
+    from .networks.aspp import drop_image_pooling
+
+    gen_config = dict(state["generator_config"])
+    if not gen_config.get("aspp_image_pooling", True):
+        raise ModelError("the checkpoint's generator has no ASPP image pooling to remove")
+    out = slim_checkpoint(state)
+    out["generator"] = drop_image_pooling(state["generator"], "aspp.0.", len(gen_config["aspp_rates"]))
+    out["generator_config"] = {**gen_config, "aspp_image_pooling": False}
+    config = dict(state.get("config") or {})
+    config["generator"] = {**dict(config.get("generator") or {}), "aspp_image_pooling": False}
+    out["config"] = config
+    return out

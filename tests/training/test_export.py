@@ -194,3 +194,14 @@ def test_compact_default_export_size(tmp_path):
     ckpt = {"generator": gen.state_dict(), "generator_config": gen.config, "step": 0}
     report = export_onnx(ckpt, tmp_path / "compact.onnx", verify_shapes=((1, 64, 64), (1, 48, 72)), threads=1)
     assert report.size_bytes <= 32 * 2**20
+
+
+def test_generator_without_image_pooling_exports_with_parity(tmp_path):
+    torch.manual_seed(4)
+    gen = build_generator({**TINY, "aspp_image_pooling": False})
+    path = tmp_path / "np.pt"
+    torch.save({"generator": gen.state_dict(), "generator_config": gen.config, "step": 1, "config": {}}, path)
+    report = export_onnx(path, tmp_path / "np.onnx", verify_shapes=SHAPES, name="np", threads=1)
+    assert max(report.parity.values()) < 1e-4
+    out = _session(tmp_path / "np.onnx").run(None, {"image": np.zeros((1, 3, 64, 64), np.float32)})[0]
+    assert out.shape == (1, 10, 64, 64)

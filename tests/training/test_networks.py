@@ -228,3 +228,48 @@ def test_bench_train_step_updates_both_networks(capsys):
     assert bench.main(["--configs", "compact", "--size", "64", "--batch", "1", "--steps", "1", "--warmup", "0",
                        "--modes", "fp32", "--threads", "1", "--disc-base", "8"]) == 0
     assert "| compact | 2.27 |" in capsys.readouterr().out
+
+
+# ------------------------------------------------------------------ ASPP image pooling
+
+
+def test_aspp_without_image_pooling_is_translation_equivariant():
+    """Without its pooling branch ASPP's output at a pixel depends only on a window around it, so
+    a crop's interior equals the full input's there (the property tiled capture needs); with the
+    branch, the crop's own summary shifts every pixel."""
+    from surfacenet_cli.training.networks.aspp import ASPP
+
+    torch.manual_seed(0)
+    x = torch.randn(1, 8, 48, 48)
+    crop = x[..., 8:40, 8:40]
+    for pooling in (False, True):
+        aspp = ASPP(8, 8, rates=(1, 2, 3), image_pooling=pooling).eval()
+        with torch.no_grad():
+            full, part = aspp(x)[..., 8:40, 8:40], aspp(crop)
+        interior = (full - part)[..., 3:-3, 3:-3].abs().max().item()  # rate 3: 3 px reach
+        if pooling:
+            assert interior > 1e-3
+        else:
+            assert interior < 1e-5
+            assert len(aspp.convs) == 4 and aspp.project[0].in_channels == 4 * 8
+
+
+def test_drop_image_pooling_equals_a_zeroed_branch():
+    from surfacenet_cli.training.networks.aspp import drop_image_pooling
+
+    torch.manual_seed(1)
+    with_pool = build_generator({"name": "compact"}).eval()
+    without = build_generator({"name": "compact", "aspp_image_pooling": False}).eval()
+    assert count_parameters(without) < count_parameters(with_pool)
+    state = drop_image_pooling(with_pool.state_dict(), "aspp.0.", 3)
+    without.load_state_dict(state)  # strict: every key and shape fits
+    # Reference: the original network whose pooling branch outputs exactly 0 (ReLU of -1e4).
+    pool = with_pool.aspp[0].convs[4].conv
+    with torch.no_grad():
+        pool.weight.zero_()
+        pool.bias.fill_(-1e4)
+    photo = torch.rand(1, 3, 64, 96) * 2 - 1
+    with torch.no_grad():
+        assert torch.allclose(without(photo), with_pool(photo), atol=1e-6)
+    with pytest.raises(ValueError, match="no image-pooling branch"):
+        drop_image_pooling(state, "aspp.0.", 3)

@@ -537,3 +537,22 @@ def test_divergence_stops_with_a_clear_error_and_keeps_the_checkpoint(tmp_path, 
     after = load_checkpoint(tmp_path / "run" / "last.pt")
     assert after["step"] == 2
     assert all(torch.equal(v, after["generator"][k]) for k, v in good["generator"].items())
+
+
+def test_checkpoint_without_image_pooling_resumes_the_run(tmp_path):
+    from surfacenet_cli.training.checkpoint import without_image_pooling
+
+    Trainer(tiny(steps=4), tmp_path / "a").run()
+    state = load_checkpoint(tmp_path / "a" / "last.pt")
+    converted = without_image_pooling(state)
+    assert converted["generator_config"]["aspp_image_pooling"] is False
+    assert converted["config"]["generator"]["aspp_image_pooling"] is False
+    assert converted["optimizers"] is None and converted["step"] == 4
+    assert not any(".convs.4." in k for k in converted["generator"])
+    save_checkpoint(converted, tmp_path / "np.pt")
+    trainer = Trainer(tc.validate(tc.merge(tc.DEFAULTS, converted["config"]) | {"steps": 6}), tmp_path / "b",
+                      resume=tmp_path / "np.pt")
+    trainer.run()
+    assert load_checkpoint(tmp_path / "b" / "last.pt")["step"] == 6
+    with pytest.raises(ModelError, match="no ASPP image pooling"):
+        without_image_pooling(converted)

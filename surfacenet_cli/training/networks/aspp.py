@@ -4,16 +4,21 @@ Five parallel branches over the backbone features — a 1×1 convolution, three 
 convolutions (rates 12/24/36 in the paper) and global image pooling — are concatenated, projected
 by a 1×1 convolution, then refined by a 3×3 convolution (torchvision's ``DeepLabHead`` layout,
 which the SurfaceNet authors use with 256 output channels).
+
+The image-pooling branch summarises whatever the network is shown: under tiled capture that is one
+tile, so neighbouring tiles get different summaries and the maps change in tile-sized blocks.
+``image_pooling=False`` leaves the branch out (four branches); :func:`drop_image_pooling` turns a
+state dict with the branch into one without.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import torch
 from torch import nn
 
-__all__ = ["ASPP", "ASPPHead"]
+__all__ = ["ASPP", "ASPPHead", "drop_image_pooling"]
 
 
 def _conv_bn_relu(in_ch: int, out_ch: int, kernel: int, dilation: int = 1) -> nn.Sequential:
@@ -49,13 +54,16 @@ class ASPP(nn.Module):
     Args:
         rates: dilation rates of the three 3×3 branches (paper: 12, 24, 36 at output stride 8).
         dropout: dropout after the projection (torchvision: 0.5).
+        image_pooling: include the global image-pooling branch (DeepLabV3, the paper).
     """
 
-    def __init__(self, in_ch: int, out_ch: int, rates: Sequence[int] = (12, 24, 36), dropout: float = 0.0) -> None:
+    def __init__(self, in_ch: int, out_ch: int, rates: Sequence[int] = (12, 24, 36), dropout: float = 0.0,
+                 image_pooling: bool = True) -> None:
         super().__init__()
         branches: list[nn.Module] = [_conv_bn_relu(in_ch, out_ch, 1)]
         branches += [_conv_bn_relu(in_ch, out_ch, 3, int(rate)) for rate in rates]
-        branches.append(_ImagePooling(in_ch, out_ch))
+        if image_pooling:
+            branches.append(_ImagePooling(in_ch, out_ch))
         self.convs = nn.ModuleList(branches)
         self.project = nn.Sequential(
             nn.Conv2d(out_ch * len(branches), out_ch, 1, bias=False),
@@ -71,5 +79,32 @@ class ASPP(nn.Module):
 class ASPPHead(nn.Sequential):
     """ASPP followed by a 3×3 conv-BN-ReLU (DeepLabV3 head without its classifier)."""
 
-    def __init__(self, in_ch: int, out_ch: int, rates: Sequence[int] = (12, 24, 36), dropout: float = 0.0) -> None:
-        super().__init__(ASPP(in_ch, out_ch, rates, dropout), *_conv_bn_relu(out_ch, out_ch, 3))
+    def __init__(self, in_ch: int, out_ch: int, rates: Sequence[int] = (12, 24, 36), dropout: float = 0.0,
+                 image_pooling: bool = True) -> None:
+        super().__init__(ASPP(in_ch, out_ch, rates, dropout, image_pooling), *_conv_bn_relu(out_ch, out_ch, 3))
+
+
+def drop_image_pooling(state: Mapping[str, torch.Tensor], prefix: str, num_rates: int) -> dict[str, torch.Tensor]:
+    """A state dict of an :class:`ASPP` with image pooling, for the same ASPP without it.
+
+    Removes the pooling branch's weights and the projection's input columns that read it, so
+    every other branch keeps its weights. The result equals the original network with the
+    pooling branch's output replaced by zeros (in training mode BatchNorm then also absorbs its
+    mean contribution).
+
+    Args:
+        state: the whole model's state dict.
+        prefix: the ASPP module's key prefix, e.g. ``"aspp.0."``.
+        num_rates: number of atrous branches (the pooling branch is ``convs.{num_rates + 1}``).
+
+    Raises:
+        ValueError: ``state`` has no pooling branch under ``prefix``.
+    """
+    pool = f"{prefix}convs.{num_rates + 1}."
+    if not any(k.startswith(pool) for k in state):
+        raise ValueError(f"no image-pooling branch under {pool!r}")
+    out = {k: v for k, v in state.items() if not k.startswith(pool)}
+    weight = out[f"{prefix}project.0.weight"]
+    width = weight.shape[0]
+    out[f"{prefix}project.0.weight"] = weight[:, : width * (num_rates + 1)].clone()
+    return out

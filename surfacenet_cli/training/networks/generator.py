@@ -61,6 +61,9 @@ class GeneratorConfig:
         aspp_channels: width of ASPP and of its 3×3 refinement.
         aspp_rates: atrous rates of the three 3×3 ASPP branches.
         aspp_dropout: dropout after the ASPP projection.
+        aspp_image_pooling: ASPP's global image-pooling branch (the paper). Off, every output
+            pixel depends only on a finite neighbourhood, so overlapping capture tiles agree
+            (with it, each tile's own summary shifts the maps in tile-sized blocks).
         decoder: ``"learned"`` (transposed convs) or ``"interpolate"`` (Table 3 base).
         decoder_channels: widths of the three upsampling blocks (at H/4, H/2, H); the last one is
             the number of shared full-resolution feature maps (paper: 256).
@@ -83,6 +86,7 @@ class GeneratorConfig:
     aspp_channels: int = 256
     aspp_rates: tuple[int, ...] = (12, 24, 36)
     aspp_dropout: float = 0.0
+    aspp_image_pooling: bool = True
     decoder: str = "learned"
     decoder_channels: tuple[int, ...] = (256, 256, 256)
     residual_layers: int | tuple[int, ...] = 1
@@ -241,7 +245,8 @@ class SurfaceNetGenerator(nn.Module):
         self.backbone = ResNet(config.block, config.layers, config.widths, config.stem)
         if config.backbone_weights:
             load_torchvision_weights(self.backbone, config.backbone_weights)
-        self.aspp = ASPPHead(self.backbone.out_channels, config.aspp_channels, config.aspp_rates, config.aspp_dropout)
+        self.aspp = ASPPHead(self.backbone.out_channels, config.aspp_channels, config.aspp_rates, config.aspp_dropout,
+                             config.aspp_image_pooling)
         skip = 3 if config.input_skips else 0
         res = config.residual_layers
         res = tuple(res) if isinstance(res, tuple) else (res,) * 3
