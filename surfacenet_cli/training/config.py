@@ -25,6 +25,10 @@ key                        meaning
 ``loss.alpha``             weight of the adversarial term (paper 0.2)
 ``loss.beta``              weight of 1 - MS-SSIM in L_sup (paper 0.84)
 ``loss.map_weights``       weight of each map's term in L_sup, ``{map: w}`` (paper: all 1)
+``loss.rendering_weight``  weight of an added rendering loss (L1 of log renders; paper: 0 = off)
+``loss.rendering_scenes``  random point-light scenes per step for it (``scenes.relighting_scenes``)
+``loss.rendering_crop``    side of the random window it renders (0 = the whole crop; renders are
+                           the slow part of it)
 ``loss.gan``               ``standard`` (the paper's log loss) or ``lsgan`` (the authors' code)
 ``loss.adversarial``       adversarial term on/off (off: L_sup only, no discriminator)
 ``loss.real_stream``       adversarial term also on outputs for unlabeled real photos
@@ -100,6 +104,9 @@ DEFAULTS: dict[str, Any] = {
         "alpha": 0.2,
         "beta": 0.84,
         "map_weights": {"diffuse": 1.0, "normal": 1.0, "roughness": 1.0, "specular": 1.0},
+        "rendering_weight": 0.0,
+        "rendering_scenes": 2,
+        "rendering_crop": 96,
         "gan": "standard",
         "adversarial": True,
         "real_stream": True,
@@ -301,6 +308,11 @@ def validate(config: Mapping[str, Any]) -> dict[str, Any]:
             not isinstance(w, (int, float)) or w < 0 for w in weights.values()):
         raise InputError(f"config loss.map_weights must map some of {', '.join(MAP_NAMES)} to weights >= 0; "
                          f"got {weights!r}")
+    loss = config["loss"]
+    if float(loss.get("rendering_weight", 0.0)) < 0 or int(loss.get("rendering_scenes", 1)) < 1 or int(
+            loss.get("rendering_crop", 0)) < 0:
+        raise InputError("config loss.rendering_weight must be >= 0, loss.rendering_scenes >= 1 and "
+                         "loss.rendering_crop >= 0")
     bad = [x for x in config["validation"]["lightings"] if x not in _LIGHTINGS]
     if bad:
         raise InputError(f"config validation.lightings must be among {', '.join(_LIGHTINGS)}; got {bad}")

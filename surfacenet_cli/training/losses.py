@@ -153,6 +153,40 @@ def supervised_loss(pred: torch.Tensor, target: torch.Tensor, *, beta: float = B
     return total, parts
 
 
+#: Offset inside the rendering loss's log: compresses flash hot spots, keeps dark pixels finite.
+RENDER_LOG_EPS = 0.01
+
+
+def rendering_loss(pred: torch.Tensor, target: torch.Tensor, scenes: Sequence) -> torch.Tensor:
+    """Appearance loss: mean over ``scenes`` of L1 between ``log(eps + render)`` of both materials.
+
+    Not in the SurfaceNet paper (Deschaintre et al. 2018 train with it alone). Per-map L1 lets a
+    network predict flat normals and average speculars for a long time, because their errors are
+    small in the maps; under light from other directions they change the picture a lot.
+
+    Shape:
+        pred, target: ``(B, 10, H, W)`` in the conventions; each scene a
+        :class:`~surfacenet_cli.training.render.Scene` of batch B.
+    Returns:
+        float32 scalar (gradient reaches ``pred`` only).
+    """
+    from .render import render
+
+    if pred.shape != target.shape or pred.ndim != 4 or pred.shape[1] != TOTAL_CHANNELS:
+        raise ValueError(f"pred and target must both be (B, {TOTAL_CHANNELS}, H, W), got "
+                         f"{tuple(pred.shape)} and {tuple(target.shape)}")
+    if not scenes:
+        raise ValueError("rendering_loss needs at least one scene")
+    with _fp32(pred.device):
+        terms = []
+        for scene in scenes:
+            rendered = render(pred.float(), scene)
+            with torch.no_grad():
+                truth = render(target.float(), scene)
+            terms.append((torch.log(rendered + RENDER_LOG_EPS) - torch.log(truth + RENDER_LOG_EPS)).abs().mean())
+        return torch.stack(terms).mean()
+
+
 @dataclass(frozen=True)
 class AdversarialLoss:
     """A GAN objective on discriminator logits (any shape; patch logits are averaged).

@@ -38,6 +38,7 @@ __all__ = [
     "camera_distance",
     "flash_scene",
     "natural_scene",
+    "relighting_scenes",
     "paper_eval_scenes",
     "sample_scenes",
     "concat_scenes",
@@ -483,6 +484,31 @@ def sample_scenes(
     both = concat_scenes([flash, natural])
     idx = torch.arange(batch) + batch * is_natural.long()
     return both.select(idx).to(dev)
+
+
+def relighting_scenes(
+    batch: int,
+    *,
+    generator: torch.Generator | None = None,
+    device: torch.device | str | None = None,
+    spread: FlashSpread = DEFAULT_FLASH_SPREAD,
+) -> Scene:
+    """Scenes for the rendering loss: the camera above the centre, one white point light anywhere.
+
+    The light is drawn uniformly over ``x, y`` in [-1.5, 1.5] (the patch spans [-1, 1]) at height
+    0.5-3, so most renders light the patch obliquely and show its relief, unlike a flash at the
+    camera. Its intensity gives the irradiance of ``spread``'s flashes at the patch centre,
+    ``ln(I / |p|²) ~ N(mean, std)``. One light per scene: cheap to render and differentiate.
+    """
+    g = generator
+    dev = torch.device(device) if device is not None else torch.device("cpu")
+    b = batch
+    pos = torch.cat([_rand((b, 2), g).cpu() * 3.0 - 1.5, 0.5 + 2.5 * _rand((b, 1), g).cpu()], 1)
+    fov = torch.full((b,), float(DEFAULT_FOV_DEG))
+    cam = torch.cat([torch.zeros(b, 2), camera_distance(fov)[:, None]], 1)
+    log_e = spread.log_irradiance_mean + spread.log_irradiance_std * _randn((b,), g).cpu()
+    intensity = torch.exp(log_e) * (pos**2).sum(1)
+    return flash_scene(b, fov_deg=fov, light_offset=pos - cam, intensity=intensity).to(dev)
 
 
 #: Named scene factories (``surfacenet render`` and configs pick them by name).

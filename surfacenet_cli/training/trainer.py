@@ -648,12 +648,10 @@ class Trainer:
         ``sup_<map>``, and ``adv_syn`` / ``adv_real`` (with gradient) when they apply. Real-photo
         outputs get only the adversarial term. The discriminator's parameters get no gradient.
         """
-        from .losses import adversarial_loss, supervised_loss
+        from .losses import adversarial_loss
 
         cfg = self.config["loss"]
-        l_sup, parts = supervised_loss(fwd["pred"], batch.svbrdf, beta=float(cfg["beta"]),
-                                       weights=cfg.get("map_weights"))
-        terms: dict[str, torch.Tensor] = {f"sup_{k}": v for k, v in parts.items() if "/" not in k}
+        l_sup, terms = self._sup_only(batch, fwd)
         if self.discriminator is not None:
             objective = adversarial_loss(cfg["gan"])
             d_plain = ddp.unwrap(self.discriminator)  # no gradient sync for D in the G step
@@ -710,12 +708,31 @@ class Trainer:
                              f"{self.run_dir / 'last.pt'} holds the last checkpoint (try a lower optimizer.lr)")
 
     def _sup_only(self, batch: Batch, fwd: Mapping[str, torch.Tensor | None]) -> tuple[torch.Tensor, dict]:
-        from .losses import supervised_loss
+        """L_sup (plus the weighted rendering loss when configured) and its logged parts."""
+        from .losses import rendering_loss, supervised_loss
 
         cfg = self.config["loss"]
         l_sup, parts = supervised_loss(fwd["pred"], batch.svbrdf, beta=float(cfg["beta"]),
                                        weights=cfg.get("map_weights"))
-        return l_sup, {f"sup_{k}": v for k, v in parts.items() if "/" not in k}
+        terms = {f"sup_{k}": v for k, v in parts.items() if "/" not in k}
+        weight = float(cfg.get("rendering_weight", 0.0))
+        if weight > 0:
+            from .scenes import relighting_scenes
+
+            # Its own stream per step and rank: resuming redraws the same scenes and window.
+            g = step_generator(self.seed, self.step, self.dist.rank, "rendering-loss")
+            pred, target = fwd["pred"], batch.svbrdf
+            side = int(cfg.get("rendering_crop", 0))
+            h, w = pred.shape[-2:]
+            if 0 < side < min(h, w):
+                y, x = (int(torch.randint(0, n - side + 1, (1,), generator=g)) for n in (h, w))
+                pred, target = pred[..., y:y + side, x:x + side], target[..., y:y + side, x:x + side]
+            scenes = [relighting_scenes(pred.shape[0], generator=g, device=self.device)
+                      for _ in range(int(cfg.get("rendering_scenes", 2)))]
+            l_render = rendering_loss(pred, target, scenes)
+            terms["render"] = l_render.detach()
+            l_sup = l_sup + weight * l_render
+        return l_sup, terms
 
     def set_lr(self, step: int) -> float:
         """Set both optimisers' learning rates for ``step``; returns the generator's."""

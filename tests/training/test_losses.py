@@ -170,3 +170,28 @@ def test_unknown_map_weight_raises():
     maps = _maps(1, 32)
     with pytest.raises(ValueError, match="unknown map weight.*albedo"):
         supervised_loss(maps, maps, weights={"albedo": 2.0})
+
+
+def test_rendering_loss_zero_for_equal_maps_and_driven_by_normals():
+    from surfacenet_cli.training.losses import RENDER_LOG_EPS, rendering_loss
+    from surfacenet_cli.training.render import render
+    from surfacenet_cli.training.scenes import relighting_scenes, sample_scenes
+
+    g = torch.Generator().manual_seed(0)
+    target = _maps(2, 32, seed=5)
+    scenes = [relighting_scenes(2, generator=g), sample_scenes(2, generator=g, natural_fraction=1.0)]
+    assert rendering_loss(target, target.clone(), scenes).item() == pytest.approx(0.0, abs=1e-7)
+    # Only the normals differ (flat prediction): the loss sees them, and its value is the mean
+    # over scenes of the log-render L1, recomputed here in float64.
+    pred = target.clone()
+    pred[:, CHANNEL_SLICES["normal"]] = torch.tensor([0.0, 0.0, 1.0]).view(1, 3, 1, 1)
+    pred.requires_grad_(True)
+    value = rendering_loss(pred, target, scenes)
+    expected = np.mean([
+        (torch.log(render(pred.detach().double(), s) + RENDER_LOG_EPS)
+         - torch.log(render(target.double(), s) + RENDER_LOG_EPS)).abs().mean().item() for s in scenes])
+    assert value.item() == pytest.approx(expected, rel=1e-4) and value.item() > 1e-3
+    value.backward()
+    assert float(pred.grad[:, CHANNEL_SLICES["normal"]].abs().sum()) > 0
+    with pytest.raises(ValueError, match="at least one scene"):
+        rendering_loss(pred, target, [])

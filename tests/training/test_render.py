@@ -410,3 +410,19 @@ def test_jpeg_properties():
     x = noise.clone().requires_grad_(True)
     R.jpeg_compress(x, 30).sum().backward()
     torch.testing.assert_close(x.grad, torch.ones_like(x))  # straight-through
+
+
+def test_relighting_scenes_light_the_centre_like_the_flash_spread():
+    from surfacenet_cli.training.scenes import DEFAULT_FLASH_SPREAD, relighting_scenes
+
+    g = torch.Generator().manual_seed(0)
+    scenes = relighting_scenes(4000, generator=g)
+    pos = scenes.light_pos[:, 0]
+    assert pos[:, :2].abs().max() <= 1.5 and pos[:, 2].min() >= 0.5 and pos[:, 2].max() <= 3.0
+    assert (scenes.camera[:, :2] == 0).all()
+    # Irradiance of the point light at the patch centre, ln(I / |p|²), follows the flash spread.
+    log_e = torch.log(scenes.light_intensity[:, 0, 1] / (pos**2).sum(1))
+    assert float(log_e.mean()) == pytest.approx(DEFAULT_FLASH_SPREAD.log_irradiance_mean, abs=0.03)
+    assert float(log_e.std()) == pytest.approx(DEFAULT_FLASH_SPREAD.log_irradiance_std, abs=0.03)
+    again = relighting_scenes(4000, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(again.light_pos, scenes.light_pos)

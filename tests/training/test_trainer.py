@@ -556,3 +556,17 @@ def test_checkpoint_without_image_pooling_resumes_the_run(tmp_path):
     assert load_checkpoint(tmp_path / "b" / "last.pt")["step"] == 6
     with pytest.raises(ModelError, match="no ASPP image pooling"):
         without_image_pooling(converted)
+
+
+def test_rendering_loss_term_is_logged_and_reaches_the_generator(tmp_path):
+    plain = Trainer(tiny(steps=1), tmp_path / "a")
+    with_render = Trainer(tiny(steps=1, loss={"rendering_weight": 1.0, "adversarial": False}), tmp_path / "b")
+    batch = with_render.data.batch(0, 2, 2)
+    fwd = with_render.forward(batch)
+    l_all, terms = with_render._sup_only(batch, fwd)
+    l_sup, plain_terms = plain._sup_only(batch, fwd)
+    assert "render" in terms and "render" not in plain_terms
+    assert l_all.item() == pytest.approx(l_sup.item() + terms["render"].item(), rel=1e-5)
+    assert with_render.train_step(batch)["render"] > 0
+    with pytest.raises(InputError, match="rendering_weight must be >= 0"):
+        tc.load_config(preset_name="tiny-test", overrides=["loss.rendering_weight=-1"])
