@@ -2,11 +2,11 @@
 # The paper's Table 4 loss ablation at an equal, small budget (docs/ablation.md).
 # Four runs of the compact generator from scratch, same seed, data, schedule and steps; only the
 # loss differs. Then each is exported and evaluated on the validation split (flash light).
-#   STEPS=800 bash scripts/ablation.sh        # about 4 x 20 min on one CPU core
+#   STEPS=800 bash scripts/ablation.sh        # 4 runs, 9-13 min each on one CPU core
 # ALPHA (default 0.015, the shipped model's) weights the adversarial rows; ALPHA=0.2 is the paper's.
 # SEED (default 0) seeds initialisation and data; ROWS picks rows; OUT is the runs folder.
-# The architecture and L_sup weights are pinned (the compact generator as in the paper, with ASPP
-# image pooling, every map weighing 1), so that later preset changes do not move this table.
+# The architecture and losses are pinned (the compact generator as in the paper, with ASPP image
+# pooling, every map weighing 1, no rendering loss), so that preset changes do not move the table.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 STEPS=${STEPS:-800}
@@ -16,7 +16,7 @@ OUT=${OUT:-runs/ablation}
 BIN=.venv/bin
 common=(--preset compact-cpu --steps "$STEPS" --seed "$SEED" -q --threads 1
         --set generator.aspp_image_pooling=true --set 'loss.map_weights={"diffuse": 1, "normal": 1, "roughness": 1, "specular": 1}'
-        --set discriminator.base=32
+        --set discriminator.base=32 --set loss.rendering_weight=0
         --set crop_size=128 --set validation.every=0 --set loss.adversarial_start=0
         --set schedule.warmup_steps=50 --set loss.alpha="$ALPHA" --set data.num_workers=0)
 declare -A variants=(
