@@ -170,12 +170,17 @@ PRESETS: dict[str, dict[str, Any]] = {
         # (two torch threads were 2-10x slower per step than one on the loaded 2-core machine).
         "num_threads": 1,
         "real_batch_size": 3,
-        "generator": {"name": "compact"},
+        # No ASPP image pooling: capture's tiles then agree (the pooled summary differs per tile).
+        "generator": {"name": "compact", "aspp_image_pooling": False},
         # Half the paper's discriminator width: ~4x fewer D FLOPs, in proportion to the compact G.
         "discriminator": {"name": "patch", "base": 32},
         "optimizer": {"lr": 2e-4},
         "schedule": {"type": "cosine", "warmup_steps": 200, "min_lr_ratio": 0.05},
-        "loss": {"adversarial_start": 500},
+        # The shipped model's recipe (models/surfacenet-compact.md): alpha 0.2 let the discriminator
+        # win within a few hundred steps; normals weigh 4 and a rendering loss is added, because
+        # per-map L1 alone kept them flat for thousands of steps.
+        "loss": {"adversarial_start": 500, "alpha": 0.015, "map_weights": {"normal": 4.0},
+                 "rendering_weight": 1.0},
         "data": {
             "sources": [
                 {"type": "procedural", "weight": 1.0, "pool_size": 48, "resolution": 256, "refresh_every": 2},
