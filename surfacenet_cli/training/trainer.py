@@ -651,7 +651,7 @@ class Trainer:
         from .losses import adversarial_loss
 
         cfg = self.config["loss"]
-        l_sup, terms = self._sup_only(batch, fwd)
+        l_sup, terms = self.supervised_terms(batch, fwd)
         if self.discriminator is not None:
             objective = adversarial_loss(cfg["gan"])
             d_plain = ddp.unwrap(self.discriminator)  # no gradient sync for D in the G step
@@ -685,7 +685,7 @@ class Trainer:
             self.opt_d.step()
             losses["d"] = float(d_loss.detach())
         self.opt_g.zero_grad(set_to_none=True)
-        l_sup, terms = self.generator_terms(batch, fwd) if use_adv else self._sup_only(batch, fwd)
+        l_sup, terms = self.generator_terms(batch, fwd) if use_adv else self.supervised_terms(batch, fwd)
         streams = [terms[k] for k in ("adv_syn", "adv_real") if k in terms]
         # L = L_sup + α · mean over streams (a stream's term is ℓ(D(G(x)), real)).
         adv = torch.stack(streams).mean() if streams else l_sup.new_zeros(())
@@ -707,7 +707,7 @@ class Trainer:
             raise ModelError(f"training diverged at step {self.step + 1}: {name} is {float(value.detach())}; "
                              f"{self.run_dir / 'last.pt'} holds the last checkpoint (try a lower optimizer.lr)")
 
-    def _sup_only(self, batch: Batch, fwd: Mapping[str, torch.Tensor | None]) -> tuple[torch.Tensor, dict]:
+    def supervised_terms(self, batch: Batch, fwd: Mapping[str, torch.Tensor | None]) -> tuple[torch.Tensor, dict]:
         """L_sup (plus the weighted rendering loss when configured) and its logged parts."""
         from .losses import rendering_loss, supervised_loss
 

@@ -563,8 +563,8 @@ def test_rendering_loss_term_is_logged_and_reaches_the_generator(tmp_path):
     with_render = Trainer(tiny(steps=1, loss={"rendering_weight": 1.0, "adversarial": False}), tmp_path / "b")
     batch = with_render.data.batch(0, 2, 2)
     fwd = with_render.forward(batch)
-    l_all, terms = with_render._sup_only(batch, fwd)
-    l_sup, plain_terms = plain._sup_only(batch, fwd)
+    l_all, terms = with_render.supervised_terms(batch, fwd)
+    l_sup, plain_terms = plain.supervised_terms(batch, fwd)
     assert "render" in terms and "render" not in plain_terms
     assert l_all.item() == pytest.approx(l_sup.item() + terms["render"].item(), rel=1e-5)
     assert with_render.train_step(batch)["render"] > 0
