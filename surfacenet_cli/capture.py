@@ -53,6 +53,7 @@ from .conventions import DEFAULT_NORMAL_CONVENTION, MAP_NAMES, MAPS, output_file
 from .errors import ImageWriteError, InputError, ModelError
 from .io import get_format, is_readable_image, read_image, write_map
 from .session import Generator, finish_maps, output_affine
+from .symmetry import FLIP_COUNTS, flip_averaged
 from .tiling import TileGrid, plan_tiles, tiled_inference
 
 __all__ = [
@@ -96,6 +97,7 @@ class CaptureOptions:
         output_dir: folder for all outputs; ``None``: beside each photo.
         tile, overlap: tiling; ``None``: the model's advice (see :func:`tile_settings`).
         batch: tiles per onnxruntime call.
+        flips: average each tile over this many flipped/transposed copies (1, 2, 4, 8).
         seamless: treat photos as tileable (wrap padding).
         normal_convention: ``opengl`` or ``directx`` (normal map files only).
         max_pixels: largest photo (width * height); ``None``: the reader's default.
@@ -108,6 +110,7 @@ class CaptureOptions:
     tile: int | None = None
     overlap: int | None = None
     batch: int = 1
+    flips: int = 1
     seamless: bool = False
     normal_convention: str = DEFAULT_NORMAL_CONVENTION
     max_pixels: int | None = None
@@ -360,6 +363,7 @@ def estimate_maps(
     overlap: int | None = None,
     batch: int = 1,
     seamless: bool = False,
+    flips: int = 1,
     on_tile: Callable[[int, int], None] | None = None,
 ) -> tuple[dict[str, np.ndarray], TileGrid]:
     """Run the generator over one photo in tiles: the maps, in the conventions.
@@ -372,6 +376,8 @@ def estimate_maps(
         tile, overlap: see :func:`tile_settings`.
         batch: tiles per onnxruntime call.
         seamless: wrap-around padding (tileable maps).
+        flips: average each tile's maps over this many flipped/transposed copies
+            (:mod:`surfacenet_cli.symmetry`; 1, 2, 4 or 8, at that many times the compute).
         on_tile: progress callback ``on_tile(done, total)``.
 
     Returns:
@@ -380,8 +386,10 @@ def estimate_maps(
 
     Raises:
         ModelError: onnxruntime failed on a tile.
-        InputError: invalid tile settings.
+        InputError: invalid tile settings or flip count.
     """
+    if flips not in FLIP_COUNTS:
+        raise InputError(f"flips must be one of {', '.join(map(str, FLIP_COUNTS))}; got {flips}")
     height, width = image.shape[:2]
     size, lap = tile_settings(generator, tile, overlap)
     grid = plan_tiles(height, width, tile=size, overlap=lap, multiple_of=generator.contract.input.multiple_of,
@@ -402,8 +410,13 @@ def estimate_maps(
         selected += offset4
         return selected
 
+    normal = None
+    if "normal" in maps:
+        start = sum(MAPS[name].channels for name in MAP_NAMES[:MAP_NAMES.index("normal")] if name in maps)
+        normal = slice(start, start + MAPS["normal"].channels)
     generator.preprocess(image)
-    stack = tiled_inference(image, grid, infer, out_channels=len(channels), batch=batch, on_tile=on_tile)
+    stack = tiled_inference(image, grid, flip_averaged(infer, flips, normal), out_channels=len(channels),
+                            batch=batch, on_tile=on_tile)
     return finish_maps(stack, maps), grid
 
 
@@ -442,7 +455,8 @@ def capture_image(
     height, width = image.shape[:2]
     try:
         maps, grid = estimate_maps(generator, image, maps=options.maps, tile=options.tile, overlap=options.overlap,
-                                   batch=options.batch, seamless=options.seamless, on_tile=on_tile)
+                                   batch=options.batch, seamless=options.seamless, flips=options.flips,
+                                   on_tile=on_tile)
     except ModelError as exc:
         raise ModelError(f"{exc} (on {entry.source})") from None
     del image
@@ -454,6 +468,7 @@ def capture_image(
         "seamless": options.seamless,
         "tile": f"{grid.rows.tile}x{grid.cols.tile}",
         "overlap": grid.rows.overlap,
+        "flips": options.flips,
         "surfacenet_version": __version__,
     }
     _write_all(maps, targets, options, metadata)

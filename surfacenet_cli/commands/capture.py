@@ -64,6 +64,9 @@ def _one_line(source: str, message: str) -> str:
               help="Tile overlap in pixels, at most half the tile (default: the model's advice).")
 @click.option("--batch", type=click.IntRange(min=1), default=1, show_default=True,
               help="Tiles per onnxruntime call.")
+@click.option("--flips", type=click.Choice(["1", "2", "4", "8"]), default="1", show_default=True,
+              help="Average each tile's maps over this many flipped/transposed copies (N times slower; "
+                   "slightly lower error).")
 @click.option("--skip-existing", is_flag=True,
               help="Skip a photo whose requested maps all exist (resume a batch). Default: replace them.")
 @click.option("--shard", callback=_shard_option, metavar="I/N",
@@ -77,7 +80,7 @@ def _one_line(source: str, message: str) -> str:
               help="Refuse photos with more pixels (default: $SURFACENET_MAX_PIXELS or 16384x16384).")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bars (errors are still printed).")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON record per input on stdout.")
-def capture(paths, output_dir, recursive, maps, fmt, model, tile, overlap, batch, skip_existing, shard,
+def capture(paths, output_dir, recursive, maps, fmt, model, tile, overlap, batch, flips, skip_existing, shard,
             threads, seamless, normal_convention, max_pixels, quiet, as_json) -> None:
     """Estimate diffuse, normal, roughness and specular maps from photos of flat surfaces.
 
@@ -119,7 +122,7 @@ def capture(paths, output_dir, recursive, maps, fmt, model, tile, overlap, batch
             click.echo("surfacenet capture: nothing to capture (no paths on stdin)", err=True)
         return
     options = CaptureOptions(maps=maps, fmt=fmt, output_dir=output_dir, tile=tile, overlap=overlap,
-                             batch=batch, seamless=seamless, normal_convention=normal_convention,
+                             batch=batch, flips=int(flips), seamless=seamless, normal_convention=normal_convention,
                              max_pixels=max_pixels, skip_existing=skip_existing)
     conflicts = find_conflicts(entries, options)
     if shard is not None:

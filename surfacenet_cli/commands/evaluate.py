@@ -59,6 +59,8 @@ def _write_json_atomically(path: Path, doc: dict) -> None:
               help="Side of rendered samples (materials are centre-cropped square and resampled).")
 @click.option("--tile", type=click.IntRange(min=8), default=None, help="Tile side (default: the model's advice).")
 @click.option("--overlap", type=click.IntRange(min=0), default=None, help="Tile overlap (default: the model's).")
+@click.option("--flips", type=click.Choice(["1", "2", "4", "8"]), default="1", show_default=True,
+              help="Average each tile over this many flipped/transposed copies (as capture --flips).")
 @click.option("--threads", type=click.IntRange(min=0), default=0, show_default=True,
               help="onnxruntime threads (0: all cores).")
 @click.option("--no-msssim", is_flag=True, help="Skip MS-SSIM (faster).")
@@ -72,7 +74,7 @@ def _write_json_atomically(path: Path, doc: dict) -> None:
 @click.option("--json-out", "json_out", type=click.Path(dir_okay=False, path_type=Path),
               help="Write every number (per sample and means) to this JSON file.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
-def evaluate(data, split, subset, inputs, model, predictions, lighting, seed, size, tile, overlap, threads,
+def evaluate(data, split, subset, inputs, model, predictions, lighting, seed, size, tile, overlap, flips, threads,
              no_msssim, bars, save_inputs, json_out, quiet) -> None:
     """RMSE per map and of 5 flash renderings, MS-SSIM per map, beside the trivial baseline
     (flat normal, photo as diffuse, roughness 0.5, specular 0.04).
@@ -121,7 +123,7 @@ def evaluate(data, split, subset, inputs, model, predictions, lighting, seed, si
             source = {"model": str(model_path), "model_name": generator.name, "model_sha256": generator.sha256}
 
             def predict(sample):
-                return E.predict_maps(generator, sample.photo, tile=tile, overlap=overlap)
+                return E.predict_maps(generator, sample.photo, tile=tile, overlap=overlap, flips=int(flips))
 
         lightings = ("flash", "natural") if lighting == "both" else (lighting,)
         reports = []

@@ -36,7 +36,8 @@ import torch
 
 from ..errors import ModelError
 
-__all__ = ["CHECKPOINT_FORMAT", "save_checkpoint", "load_checkpoint", "slim_checkpoint", "rng_state", "set_rng_state"]
+__all__ = ["CHECKPOINT_FORMAT", "save_checkpoint", "load_checkpoint", "slim_checkpoint", "without_image_pooling",
+           "with_unreached_taps_zeroed", "rng_state", "set_rng_state"]
 
 CHECKPOINT_FORMAT = "surfacenet-checkpoint"
 
@@ -142,3 +143,24 @@ def without_image_pooling(state: dict[str, Any]) -> dict[str, Any]:
     config["generator"] = {**dict(config.get("generator") or {}), "aspp_image_pooling": False}
     out["config"] = config
     return out
+
+
+def with_unreached_taps_zeroed(state: dict[str, Any]) -> tuple[dict[str, Any], list[int]]:
+    """A slim copy of a training checkpoint whose ASPP branches that the training crop cannot reach
+    keep only their centre tap (:func:`.networks.aspp.zero_unreached_taps`).
+
+    The feature size is ``crop_size / 8`` (the generator's output stride is 8) from the run config. At that size the
+    generator computes exactly what it did, so ``--resume`` continues the same run; the zeroed taps
+    get no gradient at that crop size and stay zero.
+
+    Returns:
+        The checkpoint and the rates whose branches were changed (empty: nothing to change).
+    """
+    from .networks.aspp import zero_unreached_taps
+
+    gen_config = dict(state["generator_config"])
+    crop = int((state.get("config") or {}).get("crop_size", 256))
+    out = slim_checkpoint(state)
+    out["generator"], changed = zero_unreached_taps(state["generator"], "aspp.0.", gen_config["aspp_rates"],
+                                                    crop // 8)
+    return out, changed

@@ -49,7 +49,9 @@ key                        meaning
                            the split file's ``real_holdout`` photos are left out
 ``data.scenes``            keyword arguments of ``render.sample_scenes`` (e.g. natural_fraction)
 ``data.augment``           ``flip`` / ``rotate``: random flips and 90° turns of the material;
-                           ``scale_range``: window side / crop side, log-uniform (zoom)
+                           ``scale_range``: window side / crop side, log-uniform (zoom);
+                           ``albedo_gain`` / ``albedo_saturation``: log-uniform ranges of the
+                           diffuse recolouring (``datasets.recolour_albedo``; [1, 1] = off)
 ``data.num_workers``       loader processes preparing maps and photo crops (0: in-process, best
                            on a few CPU cores; rendering always runs on the training device)
 ``validation.*``           ``every`` (0 = off), ``datasets`` (split keys to validate on),
@@ -124,7 +126,8 @@ DEFAULTS: dict[str, Any] = {
         ],
         "real_photos": [{"path": "real", "weight": 1.0}],
         "scenes": {},
-        "augment": {"flip": True, "rotate": True, "scale_range": [1.0, 1.0]},
+        "augment": {"flip": True, "rotate": True, "scale_range": [1.0, 1.0], "albedo_gain": [1.0, 1.0],
+                    "albedo_saturation": [1.0, 1.0]},
         "num_workers": 0,
     },
     "validation": {
@@ -188,6 +191,9 @@ PRESETS: dict[str, dict[str, Any]] = {
                 {"type": "deschaintre", "path": "des19/gt", "weight": 0.4, "split": "des19"},
             ],
             "scenes": {"natural_fraction": 0.3},
+            # Brighter and more saturated albedos than the sources hold (0.2.0 turned white paper
+            # grey and saturated reds brown; 95 % of procedural albedos are below 0.46).
+            "augment": {"albedo_gain": [0.6, 2.5], "albedo_saturation": [0.75, 1.6]},
             "num_workers": 1,
         },
         "validation": {"every": 500},
@@ -318,6 +324,12 @@ def validate(config: Mapping[str, Any]) -> dict[str, Any]:
             loss.get("rendering_crop", 0)) < 0:
         raise InputError("config loss.rendering_weight must be >= 0, loss.rendering_scenes >= 1 and "
                          "loss.rendering_crop >= 0")
+    augment = config["data"].get("augment") or {}
+    for key in ("scale_range", "albedo_gain", "albedo_saturation"):
+        value = augment.get(key, [1.0, 1.0])
+        if (not isinstance(value, (list, tuple)) or len(value) != 2
+                or not all(isinstance(v, (int, float)) and v > 0 for v in value) or value[0] > value[1]):
+            raise InputError(f"config data.augment.{key} must be [low, high] with 0 < low <= high; got {value!r}")
     bad = [x for x in config["validation"]["lightings"] if x not in _LIGHTINGS]
     if bad:
         raise InputError(f"config validation.lightings must be among {', '.join(_LIGHTINGS)}; got {bad}")

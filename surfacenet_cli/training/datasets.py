@@ -10,7 +10,9 @@ Real photos without ground truth yield ``{"image", "name"}`` only.
 
 Augmentation (:func:`augment`) crops a random window (random scale: the window is
 ``scale * S`` source pixels, resampled to ``S``), flips and rotates by multiples of 90°, applying
-the same geometry to the maps and to any stored photo. Normals are vectors in the image plane
+the same geometry to the maps and to any stored photo. Optionally it also recolours the diffuse
+albedo (:func:`recolour_albedo`: saturation and brightness, log-uniform), since the procedural and
+scanned materials rarely reach near-white or strongly saturated albedos that real surfaces have. Normals are vectors in the image plane
 (x right, y up, row 0 at the top), so they turn with the image: a horizontal flip negates
 ``n_x``, a vertical flip ``n_y``, and a counter-clockwise quarter turn maps
 ``(n_x, n_y) -> (-n_y, n_x)``.
@@ -47,6 +49,7 @@ __all__ = [
     "random_geometry",
     "random_window",
     "crop_resize",
+    "recolour_albedo",
     "augment",
     "render_inputs",
     "MaterialDataset",
@@ -165,6 +168,42 @@ def _renormalise(svbrdf: torch.Tensor) -> torch.Tensor:
     return out
 
 
+#: Brightest albedo :func:`recolour_albedo` lets its gain produce (the near-white of paper or snow).
+ALBEDO_CEILING = 0.95
+
+
+def recolour_albedo(svbrdf: torch.Tensor, gain: float, saturation: float) -> torch.Tensor:
+    """The maps with the diffuse albedo's saturation and brightness changed; a new tensor.
+
+    Each pixel's colour ``d`` (linear) becomes ``l + saturation · (d − l)`` around its luminance
+    ``l`` (Rec. 709 weights), clipped to [0, 1], then times ``gain``. The gain is lowered where
+    needed so that the 99.5th percentile of the result stays at or below
+    :data:`ALBEDO_CEILING` (a brightened material keeps its texture instead of clipping to a flat
+    white). Other maps are unchanged.
+
+    Args:
+        svbrdf: ``(10, H, W)`` maps in the conventions.
+        gain, saturation: positive factors; 1 and 1 return an unchanged copy.
+    """
+    out = svbrdf.clone()
+    sl = CHANNEL_SLICES["diffuse"]
+    d = out[sl]
+    if saturation != 1.0:
+        weights = torch.tensor([0.2126, 0.7152, 0.0722], dtype=d.dtype, device=d.device)[:, None, None]
+        lum = (d * weights).sum(0, keepdim=True)
+        d = (lum + saturation * (d - lum)).clamp(0.0, 1.0)
+    if gain > 1.0:
+        top = float(torch.quantile(d.amax(0).flatten().float(), 0.995))
+        gain = min(gain, max(1.0, ALBEDO_CEILING / max(top, 1e-6)))
+    out[sl] = (d * gain).clamp(0.0, 1.0)
+    return out
+
+
+def _log_uniform(lo: float, hi: float, generator: torch.Generator | None) -> float:
+    u = float(torch.rand((), generator=generator))
+    return math.exp(math.log(lo) + u * (math.log(hi) - math.log(lo)))
+
+
 def augment(
     svbrdf: torch.Tensor,
     image: torch.Tensor | None = None,
@@ -174,17 +213,25 @@ def augment(
     scale_range: tuple[float, float] = (1.0, 1.0),
     flips: bool = True,
     rotations: bool = True,
+    albedo_gain: tuple[float, float] = (1.0, 1.0),
+    albedo_saturation: tuple[float, float] = (1.0, 1.0),
 ) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """Random window, flips and quarter turns, the same for the maps and the photo.
+    """Random window, flips and quarter turns, the same for the maps and the photo; optionally a
+    random albedo recolouring (maps only, so not with a stored photo).
 
     Args:
         svbrdf: ``(10, H, W)`` maps in the conventions.
         image: optional ``(3, h, w)`` photo of the same material; it may have another resolution
             than the maps (the window is taken at the same relative position).
         crop_size: output side S.
+        albedo_gain, albedo_saturation: log-uniform ranges of :func:`recolour_albedo`'s factors;
+            ``(1, 1)`` (the default) draws nothing and leaves the albedo alone.
 
     Returns:
         ``((10, S, S) float32, (3, S, S) float32 or None)``.
+
+    Raises:
+        ValueError: a recolouring range together with a stored photo (they would disagree).
     """
     h, w = svbrdf.shape[-2:]
     top, left, side = random_window(h, w, crop_size, scale_range, generator)
@@ -198,6 +245,13 @@ def augment(
         iside = max(1, min(round(side * fy), ih - itop, iw - ileft))
         photo = apply_geometry(crop_resize(image, itop, ileft, iside, crop_size), geometry, svbrdf=False)
         photo = photo.clamp(0.0, 1.0)
+    recolour = tuple(albedo_gain) != (1.0, 1.0) or tuple(albedo_saturation) != (1.0, 1.0)
+    if recolour:
+        if image is not None:
+            raise ValueError("albedo recolouring would no longer match the stored photo")
+        saturation = _log_uniform(*albedo_saturation, generator)
+        gain = _log_uniform(*albedo_gain, generator)
+        maps = recolour_albedo(maps, gain, saturation)
     return maps, photo
 
 

@@ -291,6 +291,8 @@ class DataStream:
         aug = data.get("augment", {})
         self.flips, self.rotations = bool(aug.get("flip", True)), bool(aug.get("rotate", True))
         self.scale_range = tuple(float(v) for v in aug.get("scale_range", (1.0, 1.0)))
+        self.albedo_gain = tuple(float(v) for v in aug.get("albedo_gain", (1.0, 1.0)))
+        self.albedo_saturation = tuple(float(v) for v in aug.get("albedo_saturation", (1.0, 1.0)))
         self.scenes = dict(data.get("scenes", {}))
 
     def summary(self) -> dict[str, Any]:
@@ -321,7 +323,8 @@ class DataStream:
             source = self.sources[i]
             k = _randint(g, len(source))
             maps, _ = augment(source.maps(k).float(), crop_size=self.crop, generator=g,
-                              scale_range=self.scale_range, flips=self.flips, rotations=self.rotations)
+                              scale_range=self.scale_range, flips=self.flips, rotations=self.rotations,
+                              albedo_gain=self.albedo_gain, albedo_saturation=self.albedo_saturation)
             samples.append(maps)
             names.append(source.names[k])
         real = None

@@ -305,3 +305,22 @@ def test_seamless_maps_equal_a_circular_blur_end_to_end(tmp_path):
     # Model input 2c - 1 in [-1, 1], blurred, declared range [-1, 1] -> diffuse [0, 1]: blur(c).
     expected = circular_box_blur(codes / 255.0, 3)[..., :3]
     np.testing.assert_allclose(got, expected, rtol=0, atol=1e-5)
+
+
+def test_flips_option_averages_and_is_recorded(tmp_path, model):
+    """With --flips 4 the per-pixel model's scalar maps are unchanged (they follow any flip) and
+    its normals' x and y cancel; the count is written into the files' metadata."""
+    photo = random_photo(tmp_path / "wall.png", 40, 48)
+    result = invoke(str(photo), "--model", str(model), "-o", str(tmp_path / "out"), "--format", "exr32",
+                    "--tile", "32", "--overlap", "8", "--flips", "4")
+    assert result.exit_code == 0, result.stderr
+    import OpenImageIO as oiio
+
+    expected = expected_maps(oiio.ImageBuf(str(photo)).get_pixels(oiio.UINT8))
+    got = read_map(tmp_path / "out" / "wall_roughness.exr", "roughness")
+    np.testing.assert_allclose(got, expected["roughness"], rtol=0, atol=2e-4)
+    normal = read_map(tmp_path / "out" / "wall_normal.exr", "normal")
+    np.testing.assert_allclose(normal[..., :2], 0.0, atol=1e-4)
+    assert str(read_metadata(tmp_path / "out" / "wall_normal.exr")["surfacenet:flips"]) == "4"
+    bad = invoke(str(photo), "--model", str(model), "--flips", "3")
+    assert bad.exit_code == 2 and "--flips" in bad.stderr

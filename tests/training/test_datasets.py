@@ -506,3 +506,45 @@ def test_real_photo_dataset_skips_unreadable_files(tmp_path):
     assert any(np.allclose(np.moveaxis(crop, 0, -1), stored[:, x : x + 20], atol=2e-3) for x in range(11))
     with pytest.raises(DatasetError):
         datasets.RealPhotoDataset(tmp_path / "broken.jpg", crop_size=16, on_skip=lambda m: None)
+
+
+def test_recolour_albedo_saturation_gain_and_ceiling():
+    svbrdf = random_svbrdf(4, 24)[0]
+    sl = CHANNEL_SLICES["diffuse"]
+    torch.testing.assert_close(datasets.recolour_albedo(svbrdf, 1.0, 1.0), svbrdf, atol=0, rtol=0)
+    # Saturation 0: every channel becomes the pixel's Rec. 709 luminance (float64 reference).
+    grey = datasets.recolour_albedo(svbrdf, 1.0, 0.0)
+    d = svbrdf[sl].double()
+    lum = 0.2126 * d[0] + 0.7152 * d[1] + 0.0722 * d[2]
+    for c in range(3):
+        torch.testing.assert_close(grey[sl][c].double(), lum, atol=1e-6, rtol=0)
+    # Other maps are never touched.
+    keep = torch.ones(10, dtype=torch.bool)
+    keep[sl] = False
+    torch.testing.assert_close(datasets.recolour_albedo(svbrdf, 2.0, 1.5)[keep], svbrdf[keep], atol=0, rtol=0)
+    # A plain gain scales exactly while the result stays below the ceiling...
+    dim = svbrdf.clone()
+    dim[sl] = dim[sl] * 0.3
+    torch.testing.assert_close(datasets.recolour_albedo(dim, 2.0, 1.0)[sl], dim[sl] * 2.0, atol=1e-6, rtol=0)
+    # ... and is lowered so that the brightest pixels reach the ceiling instead of clipping.
+    flat = svbrdf.clone()
+    flat[sl] = 0.5
+    out = datasets.recolour_albedo(flat, 3.0, 1.0)[sl]
+    torch.testing.assert_close(out, torch.full_like(out, datasets.ALBEDO_CEILING), atol=1e-6, rtol=0)
+    # Never darker than asked for: a gain below 1 is applied as is.
+    torch.testing.assert_close(datasets.recolour_albedo(flat, 0.5, 1.0)[sl], torch.full_like(out, 0.25))
+
+
+def test_augment_recolours_maps_only_and_refuses_a_stored_photo():
+    svbrdf = random_svbrdf(5, 32)[0]
+    svbrdf[CHANNEL_SLICES["diffuse"]] *= 0.4  # room below the ceiling for the gain
+    g = torch.Generator().manual_seed(0)
+    plain, _ = datasets.augment(svbrdf, crop_size=16, generator=torch.Generator().manual_seed(0))
+    recoloured, _ = datasets.augment(svbrdf, crop_size=16, generator=g, albedo_gain=(2.0, 2.0),
+                                     albedo_saturation=(1.0, 1.0))
+    sl = CHANNEL_SLICES["diffuse"]
+    # Same window and geometry (drawn first), brighter albedo, same everything else.
+    torch.testing.assert_close(recoloured[3:], plain[3:], atol=0, rtol=0)
+    assert float(recoloured[sl].mean()) > float(plain[sl].mean()) * 1.2
+    with pytest.raises(ValueError, match="stored photo"):
+        datasets.augment(svbrdf, svbrdf[:3].clone(), crop_size=16, albedo_gain=(0.5, 2.0))

@@ -273,3 +273,32 @@ def test_drop_image_pooling_equals_a_zeroed_branch():
         assert torch.allclose(without(photo), with_pool(photo), atol=1e-6)
     with pytest.raises(ValueError, match="no image-pooling branch"):
         drop_image_pooling(state, "aspp.0.", 3)
+
+
+def test_zero_unreached_taps_changes_nothing_at_the_training_size():
+    """At 24×24 features (192² crops) the rate-24 and rate-36 branches' outer taps only read
+    padding: zeroing them leaves the output bit-identical there, changes it on a larger input,
+    and keeps the rate-12 branch whole."""
+    from surfacenet_cli.training.checkpoint import with_unreached_taps_zeroed
+    from surfacenet_cli.training.networks.aspp import zero_unreached_taps
+
+    torch.manual_seed(2)
+    gen = build_generator({"name": "compact", "aspp_image_pooling": False}).eval()
+    state, changed = zero_unreached_taps(gen.state_dict(), "aspp.0.", (12, 24, 36), 24)
+    assert changed == [24, 36]
+    zeroed = build_generator({"name": "compact", "aspp_image_pooling": False}).eval()
+    zeroed.load_state_dict(state)
+    for i in (2, 3):
+        w = state[f"aspp.0.convs.{i}.0.weight"]
+        assert w[..., 1, 1].abs().sum() > 0 and (w.abs().sum() - w[..., 1, 1].abs().sum()) == 0
+    torch.testing.assert_close(state["aspp.0.convs.1.0.weight"], gen.state_dict()["aspp.0.convs.1.0.weight"])
+    with torch.no_grad():
+        small = torch.rand(1, 3, 192, 192) * 2 - 1
+        assert torch.equal(zeroed(small), gen(small))
+        large = torch.rand(1, 3, 384, 384) * 2 - 1
+        assert (zeroed(large) - gen(large)).abs().max() > 1e-5
+    # The checkpoint form reads the crop from the run config: 256² crops reach rate 24.
+    ckpt = {"generator": gen.state_dict(), "generator_config": dict(gen.config), "optimizers": [1],
+            "config": {"crop_size": 256}}
+    out, changed = with_unreached_taps_zeroed(ckpt)
+    assert changed == [36] and out["optimizers"] is None

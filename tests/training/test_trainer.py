@@ -570,3 +570,9 @@ def test_rendering_loss_term_is_logged_and_reaches_the_generator(tmp_path):
     assert with_render.train_step(batch)["render"] > 0
     with pytest.raises(InputError, match="rendering_weight must be >= 0"):
         tc.load_config(preset_name="tiny-test", overrides=["loss.rendering_weight=-1"])
+
+
+def test_augment_ranges_are_validated():
+    for key, value in (("albedo_gain", "[2, 1]"), ("albedo_saturation", "[0, 1]"), ("scale_range", "[1]")):
+        with pytest.raises(InputError, match=f"data.augment.{key} must be"):
+            tc.load_config(preset_name="tiny-test", overrides=[f"data.augment.{key}={value}"])

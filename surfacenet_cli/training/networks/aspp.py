@@ -9,6 +9,11 @@ The image-pooling branch summarises whatever the network is shown: under tiled c
 tile, so neighbouring tiles get different summaries and the maps change in tile-sized blocks.
 ``image_pooling=False`` leaves the branch out (four branches); :func:`drop_image_pooling` turns a
 state dict with the branch into one without.
+
+A 3×3 atrous branch whose rate is at least the feature map's side never reads the image with its
+eight outer taps: they always land in the zero padding, get no gradient and keep their random
+initial values. On a larger input (a bigger capture tile) they start reading features, as noise.
+:func:`zero_unreached_taps` sets them to zero, which changes nothing at the training size.
 """
 
 from __future__ import annotations
@@ -18,7 +23,7 @@ from collections.abc import Mapping, Sequence
 import torch
 from torch import nn
 
-__all__ = ["ASPP", "ASPPHead", "drop_image_pooling"]
+__all__ = ["ASPP", "ASPPHead", "drop_image_pooling", "zero_unreached_taps"]
 
 
 def _conv_bn_relu(in_ch: int, out_ch: int, kernel: int, dilation: int = 1) -> nn.Sequential:
@@ -108,3 +113,36 @@ def drop_image_pooling(state: Mapping[str, torch.Tensor], prefix: str, num_rates
     width = weight.shape[0]
     out[f"{prefix}project.0.weight"] = weight[:, : width * (num_rates + 1)].clone()
     return out
+
+
+def zero_unreached_taps(state: Mapping[str, torch.Tensor], prefix: str, rates: Sequence[int],
+                        feature_size: int) -> tuple[dict[str, torch.Tensor], list[int]]:
+    """A state dict whose atrous branches with ``rate >= feature_size`` keep only their centre tap.
+
+    At ``feature_size`` (the training crop / output stride) such a branch's outer taps only ever
+    read the zero padding, so the result computes exactly what the original does at that size and
+    below; on larger inputs the untrained outer taps no longer add noise.
+
+    Args:
+        state: the whole model's state dict.
+        prefix: the ASPP module's key prefix, e.g. ``"aspp.0."``.
+        rates: the atrous rates, in branch order (branch ``convs.{i + 1}`` has ``rates[i]``).
+        feature_size: the smallest side of the feature maps seen in training.
+
+    Returns:
+        The new state dict and the rates whose branches were changed.
+    """
+    out = dict(state)
+    changed = []
+    for i, rate in enumerate(rates):
+        if int(rate) < feature_size:
+            continue
+        key = f"{prefix}convs.{i + 1}.0.weight"
+        weight = out[key]
+        if weight.shape[-2:] != (3, 3):
+            raise ValueError(f"{key}: expected a 3×3 kernel, got {tuple(weight.shape)}")
+        centre_only = torch.zeros_like(weight)
+        centre_only[..., 1, 1] = weight[..., 1, 1]
+        out[key] = centre_only
+        changed.append(int(rate))
+    return out, changed
