@@ -534,6 +534,8 @@ class Trainer:
             except ValueError as exc:
                 raise InputError(f"config discriminator: {exc}") from None
             self.disc_config = dict(discriminator.config)
+        if init_from is None and state is None:
+            self._zero_unreached_taps(generator)
         if init_from is not None and state is None:
             init = load_checkpoint(init_from)
             try:
@@ -607,6 +609,20 @@ class Trainer:
 
     # -------------------------------------------------------------------- one step
 
+
+    def _zero_unreached_taps(self, generator: torch.nn.Module) -> None:
+        """Start the ASPP branches whose rate the training crop cannot reach as 1×1 convolutions:
+        their outer taps would only ever read padding (no gradient), and left at their random
+        initial values they add noise on capture tiles larger than the crop."""
+        from .networks.aspp import zero_unreached_taps
+
+        aspp = getattr(generator, "aspp", None)
+        if aspp is None:
+            return
+        state, changed = zero_unreached_taps(generator.state_dict(), "aspp.0.", self.gen_config["aspp_rates"],
+                                             int(self.config["crop_size"]) // 8)
+        if changed:
+            generator.load_state_dict(state)
     def request_stop(self) -> None:
         """Ask the loop to stop after the current step (signal handlers call this)."""
         self._stop = True

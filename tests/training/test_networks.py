@@ -290,7 +290,9 @@ def test_zero_unreached_taps_changes_nothing_at_the_training_size():
     zeroed.load_state_dict(state)
     for i in (2, 3):
         w = state[f"aspp.0.convs.{i}.0.weight"]
-        assert w[..., 1, 1].abs().sum() > 0 and (w.abs().sum() - w[..., 1, 1].abs().sum()) == 0
+        outer = w.clone()
+        outer[..., 1, 1] = 0
+        assert w[..., 1, 1].abs().sum() > 0 and float(outer.abs().max()) == 0
     torch.testing.assert_close(state["aspp.0.convs.1.0.weight"], gen.state_dict()["aspp.0.convs.1.0.weight"])
     with torch.no_grad():
         small = torch.rand(1, 3, 192, 192) * 2 - 1

@@ -576,3 +576,17 @@ def test_augment_ranges_are_validated():
     for key, value in (("albedo_gain", "[2, 1]"), ("albedo_saturation", "[0, 1]"), ("scale_range", "[1]")):
         with pytest.raises(InputError, match=f"data.augment.{key} must be"):
             tc.load_config(preset_name="tiny-test", overrides=[f"data.augment.{key}={value}"])
+
+
+def test_a_fresh_run_starts_unreachable_atrous_taps_at_zero(tmp_path):
+    """Rates 12/24/36 on 64² crops (8×8 features): every off-centre tap only reads padding, so a
+    new run starts them at 0 (and they stay there); a 256² crop (32×32) keeps rates 12 and 24."""
+    for crop, zeroed in ((64, {1, 2, 3}), (256, {3})):
+        cfg = tc.load_config(preset_name="tiny-test", overrides=[f"crop_size={crop}", "validation.every=0",
+                                                                 "generator.aspp_rates=[12, 24, 36]"])
+        trainer = Trainer(cfg, tmp_path / f"run{crop}")
+        state = trainer.generator.state_dict()
+        for i in (1, 2, 3):
+            outer = state[f"aspp.0.convs.{i}.0.weight"].clone()
+            outer[..., 1, 1] = 0
+            assert (float(outer.abs().max()) == 0) == (i in zeroed), (crop, i)
