@@ -37,7 +37,7 @@ import torch
 from ..errors import ModelError
 
 __all__ = ["CHECKPOINT_FORMAT", "save_checkpoint", "load_checkpoint", "slim_checkpoint", "without_image_pooling",
-           "with_unreached_taps_zeroed", "rng_state", "set_rng_state"]
+           "with_unreached_taps_zeroed", "averaged_checkpoint", "rng_state", "set_rng_state"]
 
 CHECKPOINT_FORMAT = "surfacenet-checkpoint"
 
@@ -164,3 +164,35 @@ def with_unreached_taps_zeroed(state: dict[str, Any]) -> tuple[dict[str, Any], l
     out["generator"], changed = zero_unreached_taps(state["generator"], "aspp.0.", gen_config["aspp_rates"],
                                                     crop // 8)
     return out, changed
+
+
+def averaged_checkpoint(states: list[dict[str, Any]]) -> dict[str, Any]:
+    """A slim checkpoint whose generator weights are the mean of ``states``' (stochastic weight
+    averaging over the tail of one run, Izmailov et al. 2018).
+
+    Floating-point tensors — weights and BatchNorm running statistics — are averaged in float64;
+    integer ones (``num_batches_tracked``) come from the last state, as does everything else (the
+    step, config, discriminator), so the result describes the last checkpoint with averaged
+    generator weights. ``averaged_steps`` lists the steps that went in.
+
+    Raises:
+        ModelError: fewer than one state, or generators of different architectures.
+    """
+    if not states:
+        raise ModelError("nothing to average: no checkpoints given")
+    configs = [s["generator_config"] for s in states]
+    if any(c != configs[-1] for c in configs):
+        raise ModelError("cannot average checkpoints of different generator architectures")
+    keys = states[-1]["generator"].keys()
+    averaged = {}
+    for key in keys:
+        last = states[-1]["generator"][key]
+        if last.is_floating_point():
+            total = sum(s["generator"][key].double() for s in states)
+            averaged[key] = (total / len(states)).to(last.dtype)
+        else:
+            averaged[key] = last.clone()
+    out = slim_checkpoint(states[-1])
+    out["generator"] = averaged
+    out["averaged_steps"] = [int(s.get("step", -1)) for s in states]
+    return out

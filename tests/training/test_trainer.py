@@ -590,3 +590,38 @@ def test_a_fresh_run_starts_unreachable_atrous_taps_at_zero(tmp_path):
             outer = state[f"aspp.0.convs.{i}.0.weight"].clone()
             outer[..., 1, 1] = 0
             assert (float(outer.abs().max()) == 0) == (i in zeroed), (crop, i)
+
+
+def test_averaged_checkpoint_is_the_float64_mean_of_the_generators(tmp_path):
+    from surfacenet_cli.training.checkpoint import averaged_checkpoint
+    from surfacenet_cli.training.networks import build_generator
+
+    config = tc.preset("tiny-test")["generator"]
+    states = []
+    for seed in range(3):
+        torch.manual_seed(seed)
+        gen = build_generator(config)
+        with torch.no_grad():  # distinct BN statistics too, so they are averaged as well
+            gen.train()(torch.rand(2, 3, 32, 32) * 2 - 1)
+        states.append({"generator": gen.state_dict(), "generator_config": dict(gen.config), "step": 100 * (seed + 1),
+                       "optimizers": ["moments"], "config": {"crop_size": 64}})
+    out = averaged_checkpoint(states)
+    assert out["averaged_steps"] == [100, 200, 300] and out["step"] == 300 and out["optimizers"] is None
+    for key, value in out["generator"].items():
+        parts = [s["generator"][key] for s in states]
+        if value.is_floating_point():
+            expected = (parts[0].double() + parts[1].double() + parts[2].double()) / 3
+            torch.testing.assert_close(value.double(), expected, atol=1e-7, rtol=0)
+        else:
+            assert torch.equal(value, parts[-1])
+    # The mean of one network with itself is that network.
+    same = averaged_checkpoint([states[0], states[0]])
+    for key, value in same["generator"].items():
+        torch.testing.assert_close(value, states[0]["generator"][key], atol=1e-7, rtol=0)
+    path = save_checkpoint(out, tmp_path / "avg.pt")
+    build_generator(config).load_state_dict(load_checkpoint(path)["generator"])
+    other = {**states[0], "generator_config": {**states[0]["generator_config"], "stem": 16}}
+    with pytest.raises(ModelError, match="different generator architectures"):
+        averaged_checkpoint([states[1], other])
+    with pytest.raises(ModelError, match="nothing to average"):
+        averaged_checkpoint([])
