@@ -280,3 +280,20 @@ def test_undefined_msssim_of_tiny_images_is_null_in_the_json(tmp_path):
     assert "NaN" not in text
     summary = json.loads(text)["results"][0]["summary"]["all"]
     assert summary["model"]["msssim_diffuse"] is None and summary["model"]["diffuse"] > 0
+
+
+def test_eval_flips_leave_an_equivariant_model_unchanged(tmp_path):
+    """The test model (diffuse = photo, flat normal, constants) follows any flip exactly, so
+    averaging over 8 flipped/transposed copies must give the same numbers."""
+    make_strips(tmp_path / "strips")
+    model = constant_model(tmp_path / "tiny.onnx")
+    docs = []
+    for flips in ("1", "8"):
+        out = tmp_path / f"eval{flips}.json"
+        result = run(["eval", "--model", str(model), "--data", str(tmp_path / "strips"), "--json-out", str(out),
+                      "-q", "--no-msssim", "--flips", flips])
+        assert result.exit_code == 0, result.output
+        docs.append(json.loads(out.read_text())["results"][0]["samples"])
+    for plain, averaged in zip(*docs, strict=True):
+        for key, value in plain["model"].items():
+            assert averaged["model"][key] == pytest.approx(value, abs=1e-5), key
