@@ -191,9 +191,6 @@ PRESETS: dict[str, dict[str, Any]] = {
                 {"type": "deschaintre", "path": "des19/gt", "weight": 0.4, "split": "des19"},
             ],
             "scenes": {"natural_fraction": 0.3},
-            # Brighter and more saturated albedos than the sources hold (0.2.0 turned white paper
-            # grey and saturated reds brown; 95 % of procedural albedos are below 0.46).
-            "augment": {"albedo_gain": [0.6, 2.5], "albedo_saturation": [0.75, 1.6]},
             "num_workers": 1,
         },
         "validation": {"every": 500},
