@@ -149,20 +149,18 @@ def with_unreached_taps_zeroed(state: dict[str, Any]) -> tuple[dict[str, Any], l
     """A slim copy of a training checkpoint whose ASPP branches that the training crop cannot reach
     keep only their centre tap (:func:`.networks.aspp.zero_unreached_taps`).
 
-    The feature size is ``crop_size / 8`` (the generator's output stride is 8) from the run config. At that size the
-    generator computes exactly what it did, so ``--resume`` continues the same run; the zeroed taps
-    get no gradient at that crop size and stay zero.
+    The crop size comes from the run config. At that size the generator computes exactly what it
+    did, so ``--resume`` continues the same run; the zeroed taps get no gradient there and stay
+    zero.
 
     Returns:
         The checkpoint and the rates whose branches were changed (empty: nothing to change).
     """
-    from .networks.aspp import zero_unreached_taps
+    from .networks import zero_unreached_aspp_taps
 
-    gen_config = dict(state["generator_config"])
     crop = int((state.get("config") or {}).get("crop_size", 256))
     out = slim_checkpoint(state)
-    out["generator"], changed = zero_unreached_taps(state["generator"], "aspp.0.", gen_config["aspp_rates"],
-                                                    crop // 8)
+    out["generator"], changed = zero_unreached_aspp_taps(state["generator"], state["generator_config"], crop)
     return out, changed
 
 

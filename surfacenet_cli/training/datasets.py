@@ -10,12 +10,12 @@ Real photos without ground truth yield ``{"image", "name"}`` only.
 
 Augmentation (:func:`augment`) crops a random window (random scale: the window is
 ``scale * S`` source pixels, resampled to ``S``), flips and rotates by multiples of 90°, applying
-the same geometry to the maps and to any stored photo. Optionally it also recolours the diffuse
-albedo (:func:`recolour_albedo`: saturation and brightness, log-uniform), since the procedural and
-scanned materials rarely reach near-white or strongly saturated albedos that real surfaces have. Normals are vectors in the image plane
+the same geometry to the maps and to any stored photo. Normals are vectors in the image plane
 (x right, y up, row 0 at the top), so they turn with the image: a horizontal flip negates
 ``n_x``, a vertical flip ``n_y``, and a counter-clockwise quarter turn maps
-``(n_x, n_y) -> (-n_y, n_x)``.
+``(n_x, n_y) -> (-n_y, n_x)``. Optionally it also recolours the diffuse albedo
+(:func:`recolour_albedo`: saturation and brightness, log-uniform), since the procedural and
+scanned materials rarely reach the near-white or strongly saturated albedos of real surfaces.
 
 Inputs are rendered either per sample on the CPU (``image="render"``) or, faster on a GPU, per
 batch on the device: build the dataset with ``image="none"`` and call :func:`render_inputs` on

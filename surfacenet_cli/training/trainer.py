@@ -502,7 +502,7 @@ class Trainer:
 
     def __init__(self, config: Mapping[str, Any], run_dir: str | Path, *, resume: str | Path | None = None,
                  init_from: str | Path | None = None, device: str | None = None):
-        from .networks import build_discriminator, build_generator, generator_config
+        from .networks import build_discriminator, build_generator, generator_config, zero_unreached_aspp_taps
 
         self.run_dir = Path(run_dir)
         state = load_checkpoint(resume) if resume is not None else None
@@ -535,7 +535,12 @@ class Trainer:
                 raise InputError(f"config discriminator: {exc}") from None
             self.disc_config = dict(discriminator.config)
         if init_from is None and state is None:
-            self._zero_unreached_taps(generator)
+            # Taps the crop cannot reach only ever read padding (no gradient): left at their random
+            # initial values they would add noise on capture tiles larger than the crop.
+            zeroed, changed = zero_unreached_aspp_taps(generator.state_dict(), self.gen_config,
+                                                       int(self.config["crop_size"]))
+            if changed:
+                generator.load_state_dict(zeroed)
         if init_from is not None and state is None:
             init = load_checkpoint(init_from)
             try:
@@ -610,19 +615,6 @@ class Trainer:
     # -------------------------------------------------------------------- one step
 
 
-    def _zero_unreached_taps(self, generator: torch.nn.Module) -> None:
-        """Start the ASPP branches whose rate the training crop cannot reach as 1×1 convolutions:
-        their outer taps would only ever read padding (no gradient), and left at their random
-        initial values they add noise on capture tiles larger than the crop."""
-        from .networks.aspp import zero_unreached_taps
-
-        aspp = getattr(generator, "aspp", None)
-        if aspp is None:
-            return
-        state, changed = zero_unreached_taps(generator.state_dict(), "aspp.0.", self.gen_config["aspp_rates"],
-                                             int(self.config["crop_size"]) // 8)
-        if changed:
-            generator.load_state_dict(state)
     def request_stop(self) -> None:
         """Ask the loop to stop after the current step (signal handlers call this)."""
         self._stop = True

@@ -8,21 +8,25 @@ from .flops import count_flops, count_parameters
 from .generator import (
     DEFAULT_GENERATOR,
     GENERATORS,
+    OUTPUT_STRIDE,
     GeneratorConfig,
     SurfaceNetGenerator,
     activate_maps,
     build_generator,
     generator_config,
+    zero_unreached_aspp_taps,
 )
 
 __all__ = [
     "DEFAULT_GENERATOR",
     "GENERATORS",
+    "OUTPUT_STRIDE",
     "GeneratorConfig",
     "SurfaceNetGenerator",
     "activate_maps",
     "build_generator",
     "generator_config",
+    "zero_unreached_aspp_taps",
     "DISCRIMINATORS",
     "DiscriminatorConfig",
     "build_discriminator",

@@ -32,17 +32,19 @@ import torch.nn.functional as F
 from torch import nn
 
 from ...conventions import MAP_NAMES, MAPS
-from .aspp import ASPPHead
+from .aspp import ASPPHead, zero_unreached_taps
 from .backbone import BasicBlock, ResNet, load_torchvision_weights
 
 __all__ = [
     "DEFAULT_GENERATOR",
+    "OUTPUT_STRIDE",
     "activate_maps",
     "GeneratorConfig",
     "GENERATORS",
     "SurfaceNetGenerator",
     "build_generator",
     "generator_config",
+    "zero_unreached_aspp_taps",
 ]
 
 DECODERS = ("learned", "interpolate")
@@ -285,6 +287,22 @@ class SurfaceNetGenerator(nn.Module):
         for block in self.refine:
             feat = block(self._cat(feat, image, 1))
         return activate_maps({name: head(feat) for name, head in self.heads.items()})
+
+
+#: Backbone output stride of every generator: features are (H/8, W/8).
+OUTPUT_STRIDE = 8
+
+
+def zero_unreached_aspp_taps(state: Mapping[str, torch.Tensor], config: Mapping[str, Any],
+                             crop_size: int) -> tuple[dict[str, torch.Tensor], list[int]]:
+    """A generator state dict whose ASPP branches that ``crop_size`` crops cannot reach keep only
+    their centre tap (:func:`.aspp.zero_unreached_taps` at ``crop_size / OUTPUT_STRIDE``).
+
+    Returns:
+        The state dict and the rates whose branches were changed.
+    """
+    rates = generator_config(dict(config)).aspp_rates
+    return zero_unreached_taps(state, "aspp.0.", rates, crop_size // OUTPUT_STRIDE)
 
 
 def build_generator(config: Mapping[str, Any] | GeneratorConfig | str | None = None) -> SurfaceNetGenerator:
