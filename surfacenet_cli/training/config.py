@@ -51,7 +51,9 @@ key                        meaning
 ``data.augment``           ``flip`` / ``rotate``: random flips and 90° turns of the material;
                            ``scale_range``: window side / crop side, log-uniform (zoom);
                            ``albedo_gain`` / ``albedo_saturation``: log-uniform ranges of the
-                           diffuse recolouring (``datasets.recolour_albedo``; [1, 1] = off)
+                           diffuse recolouring (``datasets.recolour_albedo``; [1, 1] = off);
+                           ``swap_normals`` / ``flat_normals``: share of samples given another
+                           material's normals / flat normals (``datasets.with_normals``; 0 = off)
 ``data.num_workers``       loader processes preparing maps and photo crops (0: in-process, best
                            on a few CPU cores; rendering always runs on the training device)
 ``validation.*``           ``every`` (0 = off), ``datasets`` (split keys to validate on),
@@ -127,7 +129,7 @@ DEFAULTS: dict[str, Any] = {
         "real_photos": [{"path": "real", "weight": 1.0}],
         "scenes": {},
         "augment": {"flip": True, "rotate": True, "scale_range": [1.0, 1.0], "albedo_gain": [1.0, 1.0],
-                    "albedo_saturation": [1.0, 1.0]},
+                    "albedo_saturation": [1.0, 1.0], "swap_normals": 0.0, "flat_normals": 0.0},
         "num_workers": 0,
     },
     "validation": {
@@ -327,6 +329,10 @@ def validate(config: Mapping[str, Any]) -> dict[str, Any]:
         if (not isinstance(value, (list, tuple)) or len(value) != 2
                 or not all(isinstance(v, (int, float)) and v > 0 for v in value) or value[0] > value[1]):
             raise InputError(f"config data.augment.{key} must be [low, high] with 0 < low <= high; got {value!r}")
+    shares = [augment.get(key, 0.0) for key in ("swap_normals", "flat_normals")]
+    if not all(isinstance(v, (int, float)) and 0 <= v <= 1 for v in shares) or sum(shares) > 1:
+        raise InputError("config data.augment.swap_normals and flat_normals must be shares in [0, 1] "
+                         f"with a sum <= 1; got {shares[0]!r} and {shares[1]!r}")
     bad = [x for x in config["validation"]["lightings"] if x not in _LIGHTINGS]
     if bad:
         raise InputError(f"config validation.lightings must be among {', '.join(_LIGHTINGS)}; got {bad}")

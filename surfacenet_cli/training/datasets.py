@@ -199,6 +199,31 @@ def recolour_albedo(svbrdf: torch.Tensor, gain: float, saturation: float) -> tor
     return out
 
 
+def with_normals(svbrdf: torch.Tensor, normals: torch.Tensor | None) -> torch.Tensor:
+    """The maps with their normal map replaced; a new tensor.
+
+    Giving a material the relief of another (or none) breaks the correlation between albedo
+    patterns and relief that most scanned and artist materials have (dark grooves, bright
+    ridges), so the network has to read relief from the shading of the photo rendered from these
+    maps instead of guessing it from the albedo.
+
+    Args:
+        svbrdf: ``(10, H, W)`` maps in the conventions.
+        normals: ``(3, H, W)`` unit normals (the conventions' tangent space), or None for the flat
+            normal ``(0, 0, 1)`` everywhere.
+    """
+    out = svbrdf.clone()
+    sl = CHANNEL_SLICES["normal"]
+    if normals is None:
+        out[sl] = 0.0
+        out[sl.start + 2] = 1.0
+    else:
+        if normals.shape != out[sl].shape:
+            raise ValueError(f"normals must be {tuple(out[sl].shape)}, got {tuple(normals.shape)}")
+        out[sl] = normals
+    return out
+
+
 def _log_uniform(lo: float, hi: float, generator: torch.Generator | None) -> float:
     u = float(torch.rand((), generator=generator))
     return math.exp(math.log(lo) + u * (math.log(hi) - math.log(lo)))

@@ -293,6 +293,8 @@ class DataStream:
         self.scale_range = tuple(float(v) for v in aug.get("scale_range", (1.0, 1.0)))
         self.albedo_gain = tuple(float(v) for v in aug.get("albedo_gain", (1.0, 1.0)))
         self.albedo_saturation = tuple(float(v) for v in aug.get("albedo_saturation", (1.0, 1.0)))
+        self.swap_normals = float(aug.get("swap_normals", 0.0))
+        self.flat_normals = float(aug.get("flat_normals", 0.0))
         self.scenes = dict(data.get("scenes", {}))
 
     def summary(self) -> dict[str, Any]:
@@ -320,19 +322,47 @@ class DataStream:
         picks = torch.multinomial(self.weights, batch_size, replacement=True, generator=g).tolist()
         samples, names = [], []
         for i in picks:
-            source = self.sources[i]
-            k = _randint(g, len(source))
-            maps, _ = augment(source.maps(k).float(), crop_size=self.crop, generator=g,
-                              scale_range=self.scale_range, flips=self.flips, rotations=self.rotations,
-                              albedo_gain=self.albedo_gain, albedo_saturation=self.albedo_saturation)
+            maps, name = self._sample(i, g, augment)
             samples.append(maps)
-            names.append(source.names[k])
+            names.append(name)
+        if self.swap_normals > 0 or self.flat_normals > 0:
+            samples, names = self._remix_normals(samples, names, step)
         real = None
         if self.photos is not None and real_batch_size > 0:
             rg = step_generator(self.seed, step, self.rank, "real")
             real = torch.stack([self.photos[int(torch.randint(_BIG, (), generator=rg))]["image"]
                                 for _ in range(real_batch_size)])
         return {"step": step, "svbrdf": torch.stack(samples), "real": real, "names": names}
+
+    def _sample(self, source_index: int, g: torch.Generator, augment: Callable) -> tuple[torch.Tensor, str]:
+        source = self.sources[source_index]
+        k = _randint(g, len(source))
+        maps, _ = augment(source.maps(k).float(), crop_size=self.crop, generator=g,
+                          scale_range=self.scale_range, flips=self.flips, rotations=self.rotations,
+                          albedo_gain=self.albedo_gain, albedo_saturation=self.albedo_saturation)
+        return maps, source.names[k]
+
+    def _remix_normals(self, samples: list[torch.Tensor], names: list[str],
+                       step: int) -> tuple[list[torch.Tensor], list[str]]:
+        """Flatten (``flat_normals``) or swap for another material's (``swap_normals``) the normals
+        of a random share of the samples (:func:`datasets.with_normals`). Draws come from their own
+        stream, so turning this on leaves every other draw of the step unchanged."""
+        from .datasets import augment, with_normals
+
+        g = step_generator(self.seed, step, self.rank, "normals")
+        out_samples, out_names = [], []
+        for maps, name in zip(samples, names, strict=True):
+            u = float(torch.rand((), generator=g))
+            if u < self.flat_normals:
+                maps, name = with_normals(maps, None), f"{name}+flat"
+            elif u < self.flat_normals + self.swap_normals:
+                i = int(torch.multinomial(self.weights, 1, generator=g))
+                donor, donor_name = self._sample(i, g, augment)
+                maps = with_normals(maps, donor[CHANNEL_SLICES["normal"]])
+                name = f"{name}+normals:{donor_name}"
+            out_samples.append(maps)
+            out_names.append(name)
+        return out_samples, out_names
 
     def render(self, part: dict[str, Any]) -> dict[str, Any]:
         """Add the rendered photos (``image``) to a :meth:`materials` part, on its tensors' device."""

@@ -548,3 +548,22 @@ def test_augment_recolours_maps_only_and_refuses_a_stored_photo():
     assert float(recoloured[sl].mean()) > float(plain[sl].mean()) * 1.2
     with pytest.raises(ValueError, match="stored photo"):
         datasets.augment(svbrdf, svbrdf[:3].clone(), crop_size=16, albedo_gain=(0.5, 2.0))
+
+
+def test_with_normals_replaces_only_the_normal_map():
+    svbrdf = random_svbrdf(6, 20)[0]
+    donor = random_svbrdf(7, 20)[0]
+    sl = CHANNEL_SLICES["normal"]
+    keep = torch.ones(10, dtype=torch.bool)
+    keep[sl] = False
+    swapped = datasets.with_normals(svbrdf, donor[sl])
+    torch.testing.assert_close(swapped[sl], donor[sl], atol=0, rtol=0)
+    torch.testing.assert_close(swapped[keep], svbrdf[keep], atol=0, rtol=0)
+    flat = datasets.with_normals(svbrdf, None)
+    expected = torch.zeros(3, 20, 20)
+    expected[2] = 1.0
+    torch.testing.assert_close(flat[sl], expected, atol=0, rtol=0)
+    torch.testing.assert_close(flat[keep], svbrdf[keep], atol=0, rtol=0)
+    assert not torch.equal(svbrdf[sl], flat[sl])  # a new tensor: the input is untouched
+    with pytest.raises(ValueError, match="normals must be"):
+        datasets.with_normals(svbrdf, donor[sl][:, :10])

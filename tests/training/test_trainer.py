@@ -625,3 +625,41 @@ def test_averaged_checkpoint_is_the_float64_mean_of_the_generators(tmp_path):
         averaged_checkpoint([states[1], other])
     with pytest.raises(ModelError, match="nothing to average"):
         averaged_checkpoint([])
+
+
+def test_normal_remixing_changes_only_the_normals_of_the_chosen_share():
+    from surfacenet_cli.conventions import CHANNEL_SLICES
+    from surfacenet_cli.training.trainer import DataStream
+
+    def part(**augment):
+        cfg = tc.load_config(preset_name="tiny-test",
+                             overrides=[f"data.augment.{k}={v}" for k, v in augment.items()])
+        return DataStream(cfg, rank=0, device=torch.device("cpu")).materials(3, 8, 0)
+
+    sl = CHANNEL_SLICES["normal"]
+    keep = torch.ones(10, dtype=torch.bool)
+    keep[sl] = False
+    plain = part()
+    assert torch.equal(part(swap_normals=0.0, flat_normals=0.0)["svbrdf"], plain["svbrdf"])
+    flat = part(flat_normals=1.0)
+    assert torch.equal(flat["svbrdf"][:, keep], plain["svbrdf"][:, keep])
+    up = torch.zeros_like(flat["svbrdf"][:, sl])
+    up[:, 2] = 1.0
+    assert torch.equal(flat["svbrdf"][:, sl], up)
+    assert all(name.endswith("+flat") for name in flat["names"])
+    swapped = part(swap_normals=1.0)
+    assert torch.equal(swapped["svbrdf"][:, keep], plain["svbrdf"][:, keep])
+    normals = swapped["svbrdf"][:, sl]
+    torch.testing.assert_close(normals.norm(dim=1), torch.ones_like(normals[:, 0]), atol=1e-3, rtol=0)  # float16 pool
+    assert all("+normals:" in name for name in swapped["names"])
+    # A donor is a separate draw: most samples end up with relief other than their own.
+    differs = [not torch.equal(a, b) for a, b in zip(normals, plain["svbrdf"][:, sl], strict=True)]
+    assert sum(differs) >= 6
+    half = part(swap_normals=0.3, flat_normals=0.2)
+    assert torch.equal(half["svbrdf"][:, keep], plain["svbrdf"][:, keep])
+    for key, value in (("swap_normals", "1.5"), ("flat_normals", "-0.1")):
+        with pytest.raises(InputError, match="swap_normals and flat_normals must be shares"):
+            tc.load_config(preset_name="tiny-test", overrides=[f"data.augment.{key}={value}"])
+    with pytest.raises(InputError, match="sum <= 1"):
+        tc.load_config(preset_name="tiny-test", overrides=["data.augment.swap_normals=0.6",
+                                                            "data.augment.flat_normals=0.6"])
