@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -133,3 +134,33 @@ def test_shape_errors_are_clear():
         metrics.map_rmse(torch.zeros(1, 10, 4, 4), torch.zeros(1, 10, 4, 5))
     with pytest.raises(ValueError, match="photo"):
         metrics.trivial_baseline(torch.zeros(1, 4, 4, 4))
+
+
+def test_normal_signal_script_separates_placement_from_strength():
+    """scripts/normal_signal.py: the truth itself correlates 1; the truth at a third of its slope
+    still correlates 1 (with a lower amplitude); a shifted copy of the relief correlates ~0."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[2] / "scripts" / "normal_signal.py"
+    spec = importlib.util.spec_from_file_location("normal_signal", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+
+    rng = np.random.default_rng(0)
+    xy = rng.normal(0.0, 0.2, (64, 64, 2))
+
+    def unit(v):
+        n = np.concatenate([v, np.ones((64, 64, 1))], -1)
+        return n / np.linalg.norm(n, axis=-1, keepdims=True)
+
+    true = unit(xy)
+    same = module.normal_signal(true, true)
+    assert same["rmse"] == pytest.approx(0.0, abs=1e-12) and same["correlation"] == pytest.approx(1.0)
+    assert same["amplitude"] == pytest.approx(same["amplitude_true"])
+    weak = module.normal_signal(unit(xy / 3), true)
+    assert weak["correlation"] > 0.99 and weak["amplitude"] < 0.5 * weak["amplitude_true"]
+    flat = np.zeros_like(true)
+    flat[..., 2] = 1.0
+    assert module.normal_signal(flat, true)["rmse"] == pytest.approx(same["rmse_flat"])
+    shifted = module.normal_signal(np.roll(true, 17, axis=(0, 1)), true)
+    assert abs(shifted["correlation"]) < 0.1 and shifted["rmse"] > same["rmse_flat"]
