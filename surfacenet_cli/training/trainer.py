@@ -335,6 +335,7 @@ class DataStream:
         return {"step": step, "svbrdf": torch.stack(samples), "real": real, "names": names}
 
     def _sample(self, source_index: int, g: torch.Generator, augment: Callable) -> tuple[torch.Tensor, str]:
+        """One augmented ``(10, c, c)`` crop of a material drawn uniformly from a source, and its name."""
         source = self.sources[source_index]
         k = _randint(g, len(source))
         maps, _ = augment(source.maps(k).float(), crop_size=self.crop, generator=g,
