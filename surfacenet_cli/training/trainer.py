@@ -313,8 +313,6 @@ class DataStream:
         Returns ``{"step", "svbrdf": (B, 10, c, c), "real": (Br, 3, c, c) or None, "names"}``,
         a pure function of ``(seed, rank, step)`` (safe to compute in loader workers).
         """
-        from .datasets import augment
-
         for source in self.sources:
             if isinstance(source, ProceduralPool):
                 source.advance(step)
@@ -322,7 +320,7 @@ class DataStream:
         picks = torch.multinomial(self.weights, batch_size, replacement=True, generator=g).tolist()
         samples, names = [], []
         for i in picks:
-            maps, name = self._sample(i, g, augment)
+            maps, name = self._sample(i, g)
             samples.append(maps)
             names.append(name)
         if self.swap_normals > 0 or self.flat_normals > 0:
@@ -334,8 +332,10 @@ class DataStream:
                                 for _ in range(real_batch_size)])
         return {"step": step, "svbrdf": torch.stack(samples), "real": real, "names": names}
 
-    def _sample(self, source_index: int, g: torch.Generator, augment: Callable) -> tuple[torch.Tensor, str]:
+    def _sample(self, source_index: int, g: torch.Generator) -> tuple[torch.Tensor, str]:
         """One augmented ``(10, c, c)`` crop of a material drawn uniformly from a source, and its name."""
+        from .datasets import augment
+
         source = self.sources[source_index]
         k = _randint(g, len(source))
         maps, _ = augment(source.maps(k).float(), crop_size=self.crop, generator=g,
@@ -348,7 +348,7 @@ class DataStream:
         """Flatten (``flat_normals``) or swap for another material's (``swap_normals``) the normals
         of a random share of the samples (:func:`datasets.with_normals`). Draws come from their own
         stream, so turning this on leaves every other draw of the step unchanged."""
-        from .datasets import augment, with_normals
+        from .datasets import with_normals
 
         g = step_generator(self.seed, step, self.rank, "normals")
         out_samples, out_names = [], []
@@ -358,7 +358,7 @@ class DataStream:
                 maps, name = with_normals(maps, None), f"{name}+flat"
             elif u < self.flat_normals + self.swap_normals:
                 i = int(torch.multinomial(self.weights, 1, generator=g))
-                donor, donor_name = self._sample(i, g, augment)
+                donor, donor_name = self._sample(i, g)
                 maps = with_normals(maps, donor[CHANNEL_SLICES["normal"]])
                 name = f"{name}+normals:{donor_name}"
             out_samples.append(maps)
@@ -644,7 +644,6 @@ class Trainer:
         self._stop = False
 
     # -------------------------------------------------------------------- one step
-
 
     def request_stop(self) -> None:
         """Ask the loop to stop after the current step (signal handlers call this)."""
