@@ -7,6 +7,8 @@ key               value
 ================  ==============================================================================
 ``format``        :data:`CHECKPOINT_FORMAT` (``"surfacenet-checkpoint"``)
 ``generator``     generator ``state_dict`` (plain module, no DDP ``module.`` prefix)
+``generator_ema`` ``state_dict`` of the generator's weight average (config ``ema_decay``), or
+                  ``None``/absent; where present, exports use it (:func:`inference_weights`)
 ``generator_config``  the dict given to ``networks.build_generator``
 ``discriminator`` discriminator ``state_dict`` or ``None`` (L_sup-only runs)
 ``discriminator_config``  the dict given to ``networks.build_discriminator`` or ``None``
@@ -37,7 +39,7 @@ import torch
 from ..errors import ModelError
 
 __all__ = ["CHECKPOINT_FORMAT", "save_checkpoint", "load_checkpoint", "slim_checkpoint", "without_image_pooling",
-           "with_unreached_taps_zeroed", "averaged_checkpoint", "rng_state", "set_rng_state"]
+           "with_unreached_taps_zeroed", "averaged_checkpoint", "inference_weights", "rng_state", "set_rng_state"]
 
 CHECKPOINT_FORMAT = "surfacenet-checkpoint"
 
@@ -86,6 +88,13 @@ def load_checkpoint(path: str | Path, *, map_location: str | torch.device = "cpu
     return state
 
 
+def inference_weights(state: dict[str, Any]) -> dict[str, torch.Tensor]:
+    """The generator weights to run: the weight average (``generator_ema``) where the checkpoint
+    has one, else the trained weights (``generator``)."""
+    ema = state.get("generator_ema")
+    return ema if ema is not None else state["generator"]
+
+
 def slim_checkpoint(state: dict[str, Any]) -> dict[str, Any]:
     """A copy of ``state`` without the optimizers' moment estimates, for committing to a repository.
 
@@ -94,9 +103,15 @@ def slim_checkpoint(state: dict[str, Any]) -> dict[str, Any]:
     continues the same schedule and data stream; only Adam restarts its moment estimates (the
     first steps after such a resume take bias-corrected, fresh-moment updates), so the weights
     differ slightly from an uninterrupted run. ``optimizers`` is ``None`` in the result.
+
+    A weight average is folded in: ``generator`` becomes :func:`inference_weights` and
+    ``generator_ema`` is dropped, so the slim checkpoint exports the same model at half the size
+    and a resume continues from the average (a new average starts there).
     """
     slim = dict(state)
     slim["optimizers"] = None
+    slim["generator"] = inference_weights(state)
+    slim["generator_ema"] = None
     return slim
 
 
@@ -137,7 +152,7 @@ def without_image_pooling(state: dict[str, Any]) -> dict[str, Any]:
     if not gen_config.get("aspp_image_pooling", True):
         raise ModelError("the checkpoint's generator has no ASPP image pooling to remove")
     out = slim_checkpoint(state)
-    out["generator"] = drop_image_pooling(state["generator"], "aspp.0.", len(gen_config["aspp_rates"]))
+    out["generator"] = drop_image_pooling(out["generator"], "aspp.0.", len(gen_config["aspp_rates"]))
     out["generator_config"] = {**gen_config, "aspp_image_pooling": False}
     config = dict(state.get("config") or {})
     config["generator"] = {**dict(config.get("generator") or {}), "aspp_image_pooling": False}
@@ -160,13 +175,14 @@ def with_unreached_taps_zeroed(state: dict[str, Any]) -> tuple[dict[str, Any], l
 
     crop = int((state.get("config") or {}).get("crop_size", 256))
     out = slim_checkpoint(state)
-    out["generator"], changed = zero_unreached_aspp_taps(state["generator"], state["generator_config"], crop)
+    out["generator"], changed = zero_unreached_aspp_taps(out["generator"], state["generator_config"], crop)
     return out, changed
 
 
 def averaged_checkpoint(states: list[dict[str, Any]]) -> dict[str, Any]:
     """A slim checkpoint whose generator weights are the mean of ``states``' (stochastic weight
-    averaging over the tail of one run, Izmailov et al. 2018).
+    averaging over the tail of one run, Izmailov et al. 2018); of each state's
+    :func:`inference_weights`.
 
     Floating-point tensors — weights and BatchNorm running statistics — are averaged in float64;
     integer ones (``num_batches_tracked``) come from the last state, as does everything else (the
@@ -181,12 +197,12 @@ def averaged_checkpoint(states: list[dict[str, Any]]) -> dict[str, Any]:
     configs = [s["generator_config"] for s in states]
     if any(c != configs[-1] for c in configs):
         raise ModelError("cannot average checkpoints of different generator architectures")
-    keys = states[-1]["generator"].keys()
+    weights = [inference_weights(s) for s in states]
     averaged = {}
-    for key in keys:
-        last = states[-1]["generator"][key]
+    for key in weights[-1]:
+        last = weights[-1][key]
         if last.is_floating_point():
-            total = sum(s["generator"][key].double() for s in states)
+            total = sum(w[key].double() for w in weights)
             averaged[key] = (total / len(states)).to(last.dtype)
         else:
             averaged[key] = last.clone()

@@ -35,6 +35,9 @@ key                        meaning
 ``loss.adversarial_start`` step from which the adversarial term is used (L_sup warm start)
 ``optimizer.*``            Adam: ``lr`` (paper 4e-5), ``d_lr`` (null = lr), ``betas``,
                            ``weight_decay``, ``grad_clip`` (0 = off)
+``ema_decay``              exponential moving average of the generator weights, updated after
+                           every step (0 = off; e.g. 0.999 averages over ~1000 steps); when on,
+                           validation, ``best.pt`` and exports use the average
 ``schedule.*``             ``type`` constant|cosine|step, ``warmup_steps`` (linear from 0),
                            ``min_lr_ratio`` (cosine floor), ``milestones``/``gamma`` (step)
 ``data.root``              folder that relative source paths are resolved against
@@ -117,6 +120,7 @@ DEFAULTS: dict[str, Any] = {
         "adversarial_start": 0,
     },
     "optimizer": {"lr": 4e-5, "d_lr": None, "betas": [0.9, 0.999], "weight_decay": 0.0, "grad_clip": 0.0},
+    "ema_decay": 0.0,
     "schedule": {"type": "constant", "warmup_steps": 0, "min_lr_ratio": 0.0, "milestones": [], "gamma": 0.1},
     "data": {
         "root": "../shared/data",
@@ -180,6 +184,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         # Half the paper's discriminator width: ~4x fewer D FLOPs, in proportion to the compact G.
         "discriminator": {"name": "patch", "base": 32},
         "optimizer": {"lr": 2e-4},
+        # Cheap next to a step; a continued 0.2.1 run only looked right as a mean of checkpoints.
+        "ema_decay": 0.999,
         "schedule": {"type": "cosine", "warmup_steps": 200, "min_lr_ratio": 0.05},
         # The shipped model's recipe (models/surfacenet-compact.md): alpha 0.2 let the discriminator
         # win within a few hundred steps; normals weigh 4 and a rendering loss is added, because
@@ -299,6 +305,9 @@ def validate(config: Mapping[str, Any]) -> dict[str, Any]:
         raise InputError(f"config crop_size must be a multiple of 8; got {config['crop_size']}")
     if config["optimizer"]["lr"] <= 0:
         raise InputError(f"config optimizer.lr must be > 0; got {config['optimizer']['lr']}")
+    decay = config["ema_decay"]
+    if not isinstance(decay, (int, float)) or not 0 <= decay < 1:
+        raise InputError(f"config ema_decay must be in [0, 1) (0 = off); got {decay!r}")
     sources = config["data"]["sources"]
     if not isinstance(sources, list) or not sources:
         raise InputError("config data.sources must be a non-empty list of {type, path, weight}")

@@ -34,6 +34,7 @@ from .. import __version__
 from ..contract import METADATA_KEY, ModelContract, default_contract
 from ..conventions import MAPS
 from ..errors import ModelError
+from .checkpoint import inference_weights
 from .networks import SurfaceNetGenerator, build_generator, count_flops, count_parameters
 
 __all__ = [
@@ -81,11 +82,12 @@ class ExportReport:
 
 
 def generator_from_checkpoint(checkpoint: Mapping[str, Any], source: str = "checkpoint") -> SurfaceNetGenerator:
-    """The checkpoint's generator, weights loaded (strict), in eval mode, float32, on the CPU."""
+    """The checkpoint's generator with its :func:`.checkpoint.inference_weights` loaded (strict; the
+    weight average where there is one), in eval mode, float32, on the CPU."""
     try:
         config = dict(checkpoint["generator_config"])
-        state = checkpoint["generator"]
-    except (KeyError, TypeError):
+        state = inference_weights(checkpoint)
+    except (KeyError, TypeError, AttributeError):
         raise ModelError(f"{source}: not a surfacenet checkpoint (needs 'generator' and 'generator_config')") from None
     config.pop("backbone_weights", None)  # the weights are in the state_dict
     try:

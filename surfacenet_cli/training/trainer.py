@@ -27,6 +27,7 @@ the ``on_step`` callback and ``metrics.jsonl``.
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import math
@@ -44,7 +45,7 @@ from torch import nn
 from ..conventions import CHANNEL_SLICES
 from ..errors import DatasetError, InputError, ModelError
 from . import distributed as ddp
-from .checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from .checkpoint import inference_weights, load_checkpoint, rng_state, save_checkpoint, set_rng_state
 
 __all__ = [
     "derive_seed",
@@ -527,7 +528,8 @@ class Trainer:
         run_dir: where ``last.pt``, ``best.pt``, ``metrics.jsonl``, ``config.json`` and snapshots go.
         resume: a checkpoint to continue from (weights, optimisers, schedule, step, RNG); pass
             its own ``config`` (changed only where intended) to continue the run as it began.
-        init_from: a checkpoint whose generator weights start this run (nothing else is taken).
+        init_from: a checkpoint whose generator weights (its weight average where it has one) start
+            this run (nothing else is taken).
         device: overrides ``config["device"]``.
     """
 
@@ -575,7 +577,7 @@ class Trainer:
         if init_from is not None and state is None:
             init = load_checkpoint(init_from)
             try:
-                generator.load_state_dict(init["generator"])
+                generator.load_state_dict(inference_weights(init))
             except RuntimeError as exc:
                 raise ModelError(f"{init_from}: generator weights do not fit config generator ({exc})") from None
         generator.to(self.device)
@@ -622,6 +624,18 @@ class Trainer:
             self.metrics = dict(state.get("metrics") or {})
             self.wall_seconds = float(state.get("wall_seconds", 0.0))
             set_rng_state(state["rng"])
+
+        # The average starts from the weights the run starts from (a checkpoint saved without one
+        # included), so turning it on for a resumed run averages from there.
+        self.ema_decay = float(self.config.get("ema_decay", 0.0))
+        self.ema: nn.Module | None = None
+        if self.ema_decay > 0:
+            self.ema = copy.deepcopy(generator).eval().requires_grad_(False)
+            if state is not None and state.get("generator_ema") is not None:
+                try:
+                    self.ema.load_state_dict(state["generator_ema"])
+                except RuntimeError as exc:
+                    raise ModelError(f"{resume}: checkpoint's generator_ema does not fit ({exc})") from None
 
         self.generator = generator
         self.discriminator = discriminator
@@ -735,12 +749,28 @@ class Trainer:
         total.backward()
         self._clip(self.generator)
         self.opt_g.step()
+        self._update_ema()
         losses["sup"] = float(l_sup.detach())
         losses.update({k: float(v.detach()) for k, v in terms.items()})
         if streams:
             losses["adv"] = float(adv.detach())
         losses["total"] = float(total.detach())
         return losses
+
+    @torch.no_grad()
+    def _update_ema(self) -> None:
+        """ema <- decay * ema + (1 - decay) * weights; buffers (BatchNorm statistics) are copied."""
+        if self.ema is None:
+            return
+        g = ddp.unwrap(self.generator)
+        for e, p in zip(self.ema.parameters(), g.parameters(), strict=True):
+            e.lerp_(p.detach(), 1.0 - self.ema_decay)
+        for e, b in zip(self.ema.buffers(), g.buffers(), strict=True):
+            e.copy_(b)
+
+    def inference_generator(self) -> nn.Module:
+        """The generator that validation and exports use: the weight average when ``ema_decay`` > 0."""
+        return self.ema if self.ema is not None else ddp.unwrap(self.generator)
 
     def _check_finite(self, name: str, value: torch.Tensor) -> None:
         # Before any update, so that no checkpoint ever holds the diverged weights.
@@ -798,6 +828,7 @@ class Trainer:
         d = ddp.unwrap(self.discriminator) if self.discriminator is not None else None
         return {
             "generator": g.state_dict(),
+            "generator_ema": None if self.ema is None else self.ema.state_dict(),
             "generator_config": self.gen_config,
             "discriminator": None if d is None else d.state_dict(),
             "discriminator_config": self.disc_config,
@@ -890,8 +921,9 @@ class Trainer:
 
     @torch.no_grad()
     def validate(self) -> dict[str, Any]:
-        """Paper metrics of the current generator on the validation set; writes a contact sheet."""
-        g = ddp.unwrap(self.generator)
+        """Paper metrics of the current generator (its weight average when ``ema_decay`` > 0) on the
+        validation set; writes a contact sheet."""
+        g = self.inference_generator()
         was_training = g.training
         g.eval()
         try:

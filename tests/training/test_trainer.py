@@ -663,3 +663,54 @@ def test_normal_remixing_changes_only_the_normals_of_the_chosen_share():
     with pytest.raises(InputError, match="sum <= 1"):
         tc.load_config(preset_name="tiny-test", overrides=["data.augment.swap_normals=0.6",
                                                             "data.augment.flat_normals=0.6"])
+
+
+# ------------------------------------------------------------------------------ weight average
+
+
+def test_weight_average_follows_the_float64_recurrence(tmp_path):
+    decay = 0.6
+    trainer = Trainer(tiny(steps=3, ema_decay=decay, loss={"adversarial": False}), tmp_path / "run")
+    expected = {k: v.detach().double().clone() for k, v in trainer.generator.state_dict().items()}
+    for step in range(3):
+        trainer.train_step(trainer.data.batch(step, 2, 2))
+        for k, v in trainer.generator.state_dict().items():
+            if v.is_floating_point() and k in dict(trainer.generator.named_parameters()):
+                expected[k] = decay * expected[k] + (1 - decay) * v.detach().double()
+            else:  # buffers follow the trained network
+                expected[k] = v.detach().double().clone()
+    got = trainer.ema.state_dict()
+    assert got.keys() == expected.keys()
+    for k, v in got.items():
+        assert torch.allclose(v.double(), expected[k], atol=1e-6), k
+    # After three steps the average lags the weights.
+    assert any(not torch.equal(v, trainer.generator.state_dict()[k]) for k, v in got.items())
+
+
+def test_weight_average_is_checkpointed_resumed_and_exported(tmp_path):
+    from surfacenet_cli.training.checkpoint import averaged_checkpoint, inference_weights
+    from surfacenet_cli.training.export import generator_from_checkpoint
+
+    cfg = tiny(steps=4, ema_decay=0.9, checkpoint={"every": 100})
+    first = Trainer(cfg, tmp_path / "run")
+    first.run(stop_at=2)
+    saved = load_checkpoint(tmp_path / "run" / "last.pt")
+    ema = saved["generator_ema"]
+    assert all(torch.equal(ema[k], v) for k, v in first.ema.state_dict().items())
+    assert inference_weights(saved) is ema
+    resumed = Trainer(cfg, tmp_path / "run", resume=tmp_path / "run" / "last.pt")
+    assert all(torch.equal(resumed.ema.state_dict()[k], v) for k, v in ema.items())
+    assert resumed.inference_generator() is resumed.ema
+    # Exports, slim copies and averages use the weight average, not the trained weights.
+    exported = generator_from_checkpoint(saved).state_dict()
+    assert all(torch.equal(exported[k], v.float()) for k, v in ema.items())
+    slim = slim_checkpoint(saved)
+    assert slim["generator_ema"] is None and all(torch.equal(slim["generator"][k], v) for k, v in ema.items())
+    assert all(torch.equal(averaged_checkpoint([saved])["generator"][k], v) for k, v in ema.items())
+    # Without an average the trained weights are used, and none is stored.
+    plain = Trainer(tiny(steps=1), tmp_path / "plain")
+    plain.run()
+    state = load_checkpoint(tmp_path / "plain" / "last.pt")
+    assert state["generator_ema"] is None and inference_weights(state) is state["generator"]
+    with pytest.raises(InputError, match="ema_decay must be in"):
+        tc.load_config(preset_name="tiny-test", overrides=["ema_decay=1"])
