@@ -164,3 +164,29 @@ def test_normal_signal_script_separates_placement_from_strength():
     assert module.normal_signal(flat, true)["rmse"] == pytest.approx(same["rmse_flat"])
     shifted = module.normal_signal(np.roll(true, 17, axis=(0, 1)), true)
     assert abs(shifted["correlation"]) < 0.1 and shifted["rmse"] > same["rmse_flat"]
+
+
+def test_real_photos_script_statistics():
+    """scripts/real_photos.py: the blob share, chroma ratio and metal share on maps built to have
+    known values."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[2] / "scripts" / "real_photos.py"
+    spec = importlib.util.spec_from_file_location("real_photos", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+
+    photo = np.broadcast_to(np.array([0.8, 0.4, 0.2]), (10, 10, 3)).copy()  # chroma 0.75
+    rough = np.full((10, 10, 1), 0.5)
+    rough[:2, :5] = 0.05  # 10 of 100 pixels mirror-smooth
+    diffuse = np.broadcast_to(np.array([0.6, 0.45, 0.3]), (10, 10, 3)).copy()  # chroma 0.5
+    specular = np.full((10, 10, 3), 0.04)
+    specular[5:, :] = 0.9  # half the pixels metallic
+    stats = module.map_stats(photo, {"roughness": rough, "diffuse": diffuse, "specular": specular})
+    assert stats["smooth"] == pytest.approx(0.10)
+    assert stats["roughness"] == pytest.approx((90 * 0.5 + 10 * 0.05) / 100)
+    assert stats["chroma"] == pytest.approx(0.5 / 0.75)
+    assert stats["metal"] == pytest.approx(0.5)
+    grey = module.map_stats(np.full((4, 4, 3), 0.3), {"roughness": rough[:4, :4], "diffuse": diffuse[:4, :4],
+                                                       "specular": specular[:4, :4]})
+    assert grey["chroma"] == 1.0  # a grey photo has no colour to lose
