@@ -30,6 +30,7 @@ from torch import nn
 
 from ..conventions import CHANNEL_SLICES, TOTAL_CHANNELS, roughness_to_alpha
 from .photo import (
+    MAX_HIGHLIGHT_DARKENING,
     PhotoParams,
     jpeg_compress,
     linear_to_srgb,
@@ -73,6 +74,7 @@ __all__ = [
     "paper_eval_scenes",
     "sample_scenes",
     "to_photo",
+    "MAX_HIGHLIGHT_DARKENING",
     "PhotoParams",
     "sample_photo_params",
     "jpeg_compress",

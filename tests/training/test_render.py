@@ -382,6 +382,35 @@ def test_to_photo_exposure_and_white_balance():
     torch.testing.assert_close(out[0, :, 0, 0], expect)
 
 
+def test_highlight_protection_limits_the_clipped_share():
+    """10 % of the pixels at ``level``, the rest at 0.25 (red channel brighter, so the brightest
+    channel decides); the gains follow from the budget and the darkening floor."""
+
+    def photo(level: float, budget) -> torch.Tensor:
+        rad = torch.full((1, 3, 10, 10), 0.25)
+        rad[0, 0, :1, :] = level  # 10 of 100 pixels, red only
+        rad[0, 1:, :1, :] = 0.5 * level
+        return R.srgb_to_linear(R.to_photo(rad, clip_budget=budget, quantize=False))
+
+    halved = photo(2.0, 0.05)  # more than 5 % would clip: gain 1 / 2 brings the glint to 1
+    torch.testing.assert_close(halved[0, :, 0, 0], torch.tensor([1.0, 0.5, 0.5]))
+    torch.testing.assert_close(halved[0, :, 5, 5], torch.full((3,), 0.125))
+    assert float((halved.amax(1) > 1 - 1e-6).float().mean()) == pytest.approx(0.10)  # at 1, none above
+    kept = photo(2.0, 0.2)  # 10 % clipped is within budget: untouched
+    torch.testing.assert_close(kept[0, :, 5, 5], torch.full((3,), 0.25))
+    torch.testing.assert_close(kept[0, :, 0, 0], torch.tensor([1.0, 1.0, 1.0]))
+    floored = photo(12.0, 0.05)  # a 12x glint: darkened by the floor only, and still clips
+    gain = 1.0 / R.MAX_HIGHLIGHT_DARKENING
+    torch.testing.assert_close(floored[0, :, 5, 5], torch.full((3,), 0.25 * gain))
+    torch.testing.assert_close(floored[0, :, 0, 0], torch.ones(3))
+    torch.testing.assert_close(photo(2.0, None)[0, :, 5, 5], torch.full((3,), 0.25))
+    # The default camera draws a budget per item, from its own last draw.
+    params = R.sample_photo_params(4, generator=torch.Generator().manual_seed(0))
+    assert params.clip_budget.shape == (4,) and bool(((params.clip_budget >= 1e-4) & (params.clip_budget <= 3e-2)).all())
+    off = R.sample_photo_params(4, generator=torch.Generator().manual_seed(0), clip_budget_range=None)
+    assert off.clip_budget is None and torch.equal(off.exposure, params.exposure)
+
+
 def test_noise_level():
     rad = torch.full((1, 3, 64, 64), 1.0 / 0.9 - 0.1 / 0.9)  # 0.9·x + 0.1 = 1 -> std = noise_std
     out = R.to_photo(rad * 0.5, noise_std=0.0, quantize=False)
