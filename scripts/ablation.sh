@@ -16,7 +16,7 @@ OUT=${OUT:-runs/ablation}
 BIN=.venv/bin
 common=(--preset compact-cpu --steps "$STEPS" --seed "$SEED" -q --threads 1
         --set generator.aspp_image_pooling=true --set 'loss.map_weights={"diffuse": 1, "normal": 1, "roughness": 1, "specular": 1}'
-        --set discriminator.base=32 --set loss.rendering_weight=0
+        --set discriminator.base=32 --set loss.rendering_weight=0 --set ema_decay=0
         --set crop_size=128 --set validation.every=0 --set loss.adversarial_start=0
         --set schedule.warmup_steps=50 --set loss.alpha="$ALPHA" --set data.num_workers=0)
 declare -A variants=(
