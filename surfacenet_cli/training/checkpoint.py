@@ -9,6 +9,7 @@ key               value
 ``generator``     generator ``state_dict`` (plain module, no DDP ``module.`` prefix)
 ``generator_ema`` ``state_dict`` of the generator's weight average (config ``ema_decay``), or
                   ``None``/absent; where present, exports use it (:func:`inference_weights`)
+``ema_updates``   how many updates that average has had (its warm-up; 0 when absent)
 ``generator_config``  the dict given to ``networks.build_generator``
 ``discriminator`` discriminator ``state_dict`` or ``None`` (L_sup-only runs)
 ``discriminator_config``  the dict given to ``networks.build_discriminator`` or ``None``

@@ -629,6 +629,7 @@ class Trainer:
         # included), so turning it on for a resumed run averages from there.
         self.ema_decay = float(self.config.get("ema_decay", 0.0))
         self.ema: nn.Module | None = None
+        self.ema_updates = 0
         if self.ema_decay > 0:
             self.ema = copy.deepcopy(generator).eval().requires_grad_(False)
             if state is not None and state.get("generator_ema") is not None:
@@ -636,6 +637,7 @@ class Trainer:
                     self.ema.load_state_dict(state["generator_ema"])
                 except RuntimeError as exc:
                     raise ModelError(f"{resume}: checkpoint's generator_ema does not fit ({exc})") from None
+                self.ema_updates = int(state.get("ema_updates", 0))
 
         self.generator = generator
         self.discriminator = discriminator
@@ -757,16 +759,26 @@ class Trainer:
         losses["total"] = float(total.detach())
         return losses
 
+    def ema_decay_now(self) -> float:
+        """The decay of the next update: ``min(ema_decay, (1 + n) / (10 + n))`` after ``n``
+        updates, so that a young average is not dominated by the weights it started from (for a
+        run from scratch, random ones)."""
+        n = self.ema_updates
+        return min(self.ema_decay, (1.0 + n) / (10.0 + n))
+
     @torch.no_grad()
     def _update_ema(self) -> None:
-        """ema <- decay * ema + (1 - decay) * weights; buffers (BatchNorm statistics) are copied."""
+        """ema <- decay * ema + (1 - decay) * weights (:meth:`ema_decay_now`); buffers (BatchNorm
+        statistics) are copied."""
         if self.ema is None:
             return
         g = ddp.unwrap(self.generator)
+        decay = self.ema_decay_now()
         for e, p in zip(self.ema.parameters(), g.parameters(), strict=True):
-            e.lerp_(p.detach(), 1.0 - self.ema_decay)
+            e.lerp_(p.detach(), 1.0 - decay)
         for e, b in zip(self.ema.buffers(), g.buffers(), strict=True):
             e.copy_(b)
+        self.ema_updates += 1
 
     def inference_generator(self) -> nn.Module:
         """The generator that validation and exports use: the weight average when ``ema_decay`` > 0."""
@@ -829,6 +841,7 @@ class Trainer:
         return {
             "generator": g.state_dict(),
             "generator_ema": None if self.ema is None else self.ema.state_dict(),
+            "ema_updates": self.ema_updates,
             "generator_config": self.gen_config,
             "discriminator": None if d is None else d.state_dict(),
             "discriminator_config": self.disc_config,

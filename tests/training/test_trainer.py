@@ -670,20 +670,22 @@ def test_normal_remixing_changes_only_the_normals_of_the_chosen_share():
 
 def test_weight_average_follows_the_float64_recurrence(tmp_path):
     decay = 0.6
-    trainer = Trainer(tiny(steps=3, ema_decay=decay, loss={"adversarial": False}), tmp_path / "run")
+    trainer = Trainer(tiny(steps=40, ema_decay=decay, loss={"adversarial": False}), tmp_path / "run")
     expected = {k: v.detach().double().clone() for k, v in trainer.generator.state_dict().items()}
-    for step in range(3):
+    for step in range(40):
         trainer.train_step(trainer.data.batch(step, 2, 2))
+        d = min(decay, (1 + step) / (10 + step))  # warm-up: 0.1, 0.18, ... then 0.6 from step 13
         for k, v in trainer.generator.state_dict().items():
             if v.is_floating_point() and k in dict(trainer.generator.named_parameters()):
-                expected[k] = decay * expected[k] + (1 - decay) * v.detach().double()
+                expected[k] = d * expected[k] + (1 - d) * v.detach().double()
             else:  # buffers follow the trained network
                 expected[k] = v.detach().double().clone()
     got = trainer.ema.state_dict()
     assert got.keys() == expected.keys()
     for k, v in got.items():
         assert torch.allclose(v.double(), expected[k], atol=1e-6), k
-    # After three steps the average lags the weights.
+    assert trainer.ema_updates == 40 and trainer.ema_decay_now() == decay
+    # The average lags the weights.
     assert any(not torch.equal(v, trainer.generator.state_dict()[k]) for k, v in got.items())
 
 
@@ -700,6 +702,7 @@ def test_weight_average_is_checkpointed_resumed_and_exported(tmp_path):
     assert inference_weights(saved) is ema
     resumed = Trainer(cfg, tmp_path / "run", resume=tmp_path / "run" / "last.pt")
     assert all(torch.equal(resumed.ema.state_dict()[k], v) for k, v in ema.items())
+    assert saved["ema_updates"] == 2 and resumed.ema_updates == 2
     assert resumed.inference_generator() is resumed.ema
     # Exports, slim copies and averages use the weight average, not the trained weights.
     exported = generator_from_checkpoint(saved).state_dict()
