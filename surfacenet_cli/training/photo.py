@@ -2,8 +2,9 @@
 
 The camera model, in order: white balance and exposure gains, highlight protection (the exposure
 is lowered until at most a given share of pixels would clip, as a phone's metering does), sensor
-noise, clipping to the sensor's range, the sRGB transfer function (IEC 61966-2-1), optional JPEG compression (8×8 DCT quantisation
-of YCbCr with 4:2:0 chroma subsampling, IJG quality scaling) and 8-bit quantisation.
+noise, clipping to the sensor's range, the sRGB transfer function (IEC 61966-2-1), optional JPEG
+compression (8×8 DCT quantisation of YCbCr with 4:2:0 chroma subsampling, IJG quality scaling)
+and 8-bit quantisation.
 
 All functions take ``(B, 3, H, W)`` tensors, compute in float32 (also under bf16 autocast) and return
 float32. Rounding steps (8-bit, JPEG) pass gradients straight through, so a photo stays usable in a
@@ -245,7 +246,8 @@ class PhotoParams:
     Attributes:
         exposure: ``(B,)`` gains.
         white_balance: ``(B, 3)`` channel gains (green = 1).
-        clip_budget: ``(B,)`` largest share of clipped pixels (highlight protection; 1 = off).
+        clip_budget: ``(B,)`` largest share of clipped pixels (highlight protection), or ``None``
+            (off).
         noise_std: ``(B,)`` noise at full scale.
         jpeg_quality: ``(B,)`` int64, 0 = not compressed.
     """

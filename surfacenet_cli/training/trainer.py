@@ -625,8 +625,8 @@ class Trainer:
             self.wall_seconds = float(state.get("wall_seconds", 0.0))
             set_rng_state(state["rng"])
 
-        # The average starts from the weights the run starts from (a checkpoint saved without one
-        # included), so turning it on for a resumed run averages from there.
+        # The average starts from the run's starting weights, also when the resumed checkpoint has
+        # none, so turning it on mid-run averages from there.
         self.ema_decay = float(self.config.get("ema_decay", 0.0))
         self.ema: nn.Module | None = None
         self.ema_updates = 0
