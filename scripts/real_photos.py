@@ -27,8 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
+from surfacenet_cli.colorspace import REC709_LUMA
+
 REPO = Path(__file__).resolve().parents[1]
-_LUMA = np.array([0.2126, 0.7152, 0.0722])
 SMOOTH_BELOW = 0.1
 METAL_ABOVE = 0.25
 
@@ -50,7 +51,7 @@ def map_stats(photo_linear: np.ndarray, maps: dict[str, np.ndarray]) -> dict[str
         "smooth": float((rough < SMOOTH_BELOW).mean()),
         "roughness": float(rough.mean()),
         "chroma": _chroma(diffuse.reshape(-1, 3).mean(0)) / photo_chroma if photo_chroma > 1e-3 else 1.0,
-        "metal": float((specular @ _LUMA > METAL_ABOVE).mean()),
+        "metal": float((specular @ np.array(REC709_LUMA) > METAL_ABOVE).mean()),
     }
 
 

@@ -31,6 +31,7 @@ import numpy as np
 __all__ = [
     "SourceColourspace",
     "SOURCE_COLOURSPACES",
+    "REC709_LUMA",
     "srgb_to_linear",
     "linear_to_srgb",
     "get_colourspace",
@@ -39,6 +40,9 @@ __all__ = [
     "colourspace_from_name",
     "colourspace_from_icc",
 ]
+
+#: Luminance weights of linear sRGB / Rec. 709 primaries (R, G, B).
+REC709_LUMA: tuple[float, float, float] = (0.2126, 0.7152, 0.0722)
 
 # IEC 61966-2-1:1999, section 4.7 (decoding) and 5.2 (encoding).
 _SRGB_DECODE_KNEE = 0.04045

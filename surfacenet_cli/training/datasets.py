@@ -37,6 +37,7 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import Dataset, IterableDataset, get_worker_info
 
+from ..colorspace import REC709_LUMA
 from ..conventions import CHANNEL_SLICES, TOTAL_CHANNELS
 from ..errors import DatasetError, SurfaceNetError
 from . import render as _render
@@ -189,7 +190,7 @@ def recolour_albedo(svbrdf: torch.Tensor, gain: float, saturation: float) -> tor
     sl = CHANNEL_SLICES["diffuse"]
     d = out[sl]
     if saturation != 1.0:
-        weights = torch.tensor([0.2126, 0.7152, 0.0722], dtype=d.dtype, device=d.device)[:, None, None]
+        weights = torch.tensor(REC709_LUMA, dtype=d.dtype, device=d.device)[:, None, None]
         lum = (d * weights).sum(0, keepdim=True)
         d = (lum + saturation * (d - lum)).clamp(0.0, 1.0)
     if gain > 1.0:
