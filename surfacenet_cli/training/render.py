@@ -25,7 +25,6 @@ from __future__ import annotations
 import math
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from ..conventions import CHANNEL_SLICES, TOTAL_CHANNELS, roughness_to_alpha
@@ -106,6 +105,17 @@ def _dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return (a * b).sum(dim=2, keepdim=True)
 
 
+def _unit(x: torch.Tensor, dim: int) -> torch.Tensor:
+    """``x / max(|x|, 1e-12)`` along ``dim``, as ``F.normalize(x, dim=dim, eps=1e-12)``.
+
+    Written with ``rsqrt`` of the summed squares because ``F.normalize`` goes through
+    ``torch.linalg.vector_norm``, which on this CPU build is ~15x slower for these small channel
+    dimensions (29 ms vs 2 ms for a (6, 3, 192, 192) tensor on one thread): it was most of the
+    data stream's time.
+    """
+    return x * torch.rsqrt((x * x).sum(dim=dim, keepdim=True).clamp_min(1e-24))
+
+
 def _shade(normal: torch.Tensor, diffuse: torch.Tensor, specular: torch.Tensor, alpha: torch.Tensor,
            wo: torch.Tensor, wi: torch.Tensor, irradiance: torch.Tensor) -> torch.Tensor:
     """Reflected radiance summed over a chunk of lights.
@@ -113,7 +123,7 @@ def _shade(normal: torch.Tensor, diffuse: torch.Tensor, specular: torch.Tensor, 
     Shapes: material terms ``(B, 1, C, H, W)``; ``wi`` ``(B, L, 3, H|1, W|1)``; ``irradiance``
     ``(B, L, 3, H|1, W|1)``. Returns ``(B, 3, H, W)``.
     """
-    h = F.normalize(wi + wo, dim=2, eps=1e-12)
+    h = _unit(wi + wo, dim=2)
     n_l = _dot(normal, wi)
     n_v = _dot(normal, wo).clamp_min(0.0)
     n_h = _dot(normal, h)
@@ -162,12 +172,12 @@ def render(svbrdf: torch.Tensor, scene: Scene) -> torch.Tensor:
         scene = scene.to(device=dev, dtype=work)
         b, _, hgt, wid = x.shape
         diffuse = x[:, CHANNEL_SLICES["diffuse"]].clamp(0.0, 1.0).unsqueeze(1)
-        normal = F.normalize(x[:, CHANNEL_SLICES["normal"]], dim=1, eps=1e-12).unsqueeze(1)
+        normal = _unit(x[:, CHANNEL_SLICES["normal"]], dim=1).unsqueeze(1)
         rough = x[:, CHANNEL_SLICES["roughness"]].clamp(0.0, 1.0)
         alpha = roughness_to_alpha(rough).clamp_min(ALPHA_MIN).unsqueeze(1)
         specular = x[:, CHANNEL_SLICES["specular"]].clamp(0.0, 1.0).unsqueeze(1)
         pts = surface_points(hgt, wid, device=dev, dtype=work)[None, None]  # (1, 1, 3, H, W)
-        wo = F.normalize(scene.camera[:, None, :, None, None] - pts, dim=2, eps=1e-12)
+        wo = _unit(scene.camera[:, None, :, None, None] - pts, dim=2)
 
         out = torch.zeros(b, 3, hgt, wid, device=dev, dtype=work)
         points = _active(scene.light_intensity.detach().abs().sum(-1) > 0)
@@ -178,7 +188,7 @@ def render(svbrdf: torch.Tensor, scene: Scene) -> torch.Tensor:
             dist2 = _dot(to_light, to_light).clamp_min(1e-12)
             wi = to_light * torch.rsqrt(dist2)
             irr = scene.light_intensity[:, idx, :, None, None] / dist2
-            axis = F.normalize(scene.light_axis[:, idx], dim=-1)[..., None, None]
+            axis = _unit(scene.light_axis[:, idx], dim=-1)[..., None, None]
             cos_axis = (-_dot(wi, axis)).clamp_min(1e-12)
             # exp(e·log c) rather than c**e: e = 0 gives 1 with a finite gradient.
             cone = torch.exp(scene.light_exponent[:, idx, None, None, None] * torch.log(cos_axis))
@@ -186,7 +196,7 @@ def render(svbrdf: torch.Tensor, scene: Scene) -> torch.Tensor:
         dirs = _active(scene.dir_irradiance.detach().abs().sum(-1) > 0)
         for start in range(0, dirs.numel(), _LIGHT_CHUNK):
             idx = dirs[start:start + _LIGHT_CHUNK]
-            wi = F.normalize(scene.dir_direction[:, idx], dim=-1)[..., None, None]
+            wi = _unit(scene.dir_direction[:, idx], dim=-1)[..., None, None]
             irr = scene.dir_irradiance[:, idx, :, None, None]
             out = out + _shade(normal, diffuse, specular, alpha, wo, wi, irr)
         return out

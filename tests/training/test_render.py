@@ -455,3 +455,17 @@ def test_relighting_scenes_light_the_centre_like_the_flash_spread():
     assert float(log_e.std()) == pytest.approx(DEFAULT_FLASH_SPREAD.log_irradiance_std, abs=0.03)
     again = relighting_scenes(4000, generator=torch.Generator().manual_seed(0))
     assert torch.equal(again.light_pos, scenes.light_pos)
+
+
+def test_unit_vectors_match_f_normalize_in_float64():
+    from surfacenet_cli.training.render import _unit
+
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(2, 4, 3, 5, 5, generator=g, dtype=torch.float64)
+    x[0, 0, :, 0, 0] = 0.0  # a zero vector stays zero, as with F.normalize's eps
+    x[1, 2, :, 1, 1] = 1e-14
+    for dim in (2, -1):
+        expected = torch.nn.functional.normalize(x, dim=dim, eps=1e-12)
+        torch.testing.assert_close(_unit(x, dim), expected, rtol=1e-12, atol=1e-14)
+    y = torch.randn(3, 3, 4, 4, generator=g, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda t: _unit(t, 1), (y,))
