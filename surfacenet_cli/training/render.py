@@ -101,8 +101,9 @@ def surface_points(height: int, width: int, *, device: torch.device | str | None
     return torch.stack([xx, yy, torch.zeros_like(xx)], 0)
 
 
-def _dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    return (a * b).sum(dim=2, keepdim=True)
+def _dot1(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Per-pixel dot product of ``(B, 3, H, W)`` fields -> ``(B, 1, H, W)``."""
+    return (a * b).sum(dim=1, keepdim=True)
 
 
 def _unit(x: torch.Tensor, dim: int) -> torch.Tensor:
@@ -116,27 +117,43 @@ def _unit(x: torch.Tensor, dim: int) -> torch.Tensor:
     return x * torch.rsqrt((x * x).sum(dim=dim, keepdim=True).clamp_min(1e-24))
 
 
-def _shade(normal: torch.Tensor, diffuse: torch.Tensor, specular: torch.Tensor, alpha: torch.Tensor,
-           wo: torch.Tensor, wi: torch.Tensor, irradiance: torch.Tensor) -> torch.Tensor:
-    """Reflected radiance summed over a chunk of lights.
+def _light_sum(colour: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """``Σ_l colour[b, l, c] · weight[b, l, y, x]``: ``(B, L, 3)`` and ``(B, L, H, W)`` -> ``(B, 3, H, W)``."""
+    b, n, h, w = weight.shape
+    return torch.bmm(colour.transpose(1, 2), weight.reshape(b, n, h * w)).reshape(b, 3, h, w)
 
-    Shapes: material terms ``(B, 1, C, H, W)``; ``wi`` ``(B, L, 3, H|1, W|1)``; ``irradiance``
-    ``(B, L, 3, H|1, W|1)``. Returns ``(B, 3, H, W)``.
+
+def _shade(diffuse: torch.Tensor, specular: torch.Tensor, alpha: torch.Tensor, n_v: torch.Tensor,
+           n_wo: torch.Tensor, n_l: torch.Tensor, wo_wi: torch.Tensor, colour: torch.Tensor,
+           falloff: torch.Tensor | None) -> torch.Tensor:
+    """Reflected radiance summed over a chunk of ``L`` lights.
+
+    Every per-light quantity is a scalar field, so nothing three-channel is built per light: the
+    half vector enters only through ``n·h = (n·l + n·v) / |l + v|`` and ``v·h = (v·l + 1) / |l + v|``
+    with ``|l + v|² = 2 + 2 v·l`` (unit ``l`` and ``v``), and the light colours are applied by one
+    matrix product per term (Fresnel's ``F0 + (1 − F0) f`` splits into ``F0 (1 − f) + f``).
+
+    Shapes: ``diffuse``, ``specular`` ``(B, 3, H, W)``; ``alpha``, ``n_v`` (``n·v`` clamped at 0),
+    ``n_wo`` (``n·v`` unclamped) ``(B, 1, H, W)``; ``n_l``, ``wo_wi`` (``v·l``) ``(B, L, H, W)``;
+    ``colour`` ``(B, L, 3)`` (intensity or irradiance per light); ``falloff`` ``(B, L, H, W)``
+    scalar irradiance factor (``1/d²`` and cone) or ``None`` (directional lights). Returns
+    ``(B, 3, H, W)``.
     """
-    h = _unit(wi + wo, dim=2)
-    n_l = _dot(normal, wi)
-    n_v = _dot(normal, wo).clamp_min(0.0)
-    n_h = _dot(normal, h)
-    v_h = _dot(wo, h).clamp(0.0, 1.0)
+    inv_len = torch.rsqrt((2.0 + 2.0 * wo_wi).clamp_min(1e-24))
+    n_h = (n_l + n_wo) * inv_len
+    v_h = ((wo_wi + 1.0) * inv_len).clamp(0.0, 1.0)
     a2 = alpha * alpha
     denom = (n_h * n_h) * (a2 - 1.0) + 1.0
     d = torch.where(n_h > 0, a2 / (math.pi * denom * denom), torch.zeros_like(n_h))
-    fresnel = specular + (1.0 - specular) * (1.0 - v_h) ** 5
+    schlick = (1.0 - v_h) ** 5
     k = alpha / 2
     n_l_pos = n_l.clamp_min(0.0)
     vis = 1.0 / ((n_l_pos * (1 - k) + k) * (n_v * (1 - k) + k))
-    brdf = diffuse * (1.0 - specular) / math.pi + d * fresnel * vis / 4.0
-    return (brdf * irradiance * n_l_pos).sum(dim=1)
+    lit = n_l_pos if falloff is None else n_l_pos * falloff
+    spec = d * vis * lit / 4.0
+    spec_f = spec * schlick
+    return (diffuse * (1.0 - specular) / math.pi * _light_sum(colour, lit)
+            + specular * _light_sum(colour, spec - spec_f) + _light_sum(colour, spec_f))
 
 
 def _check(svbrdf: torch.Tensor, scene: Scene) -> None:
@@ -171,34 +188,51 @@ def render(svbrdf: torch.Tensor, scene: Scene) -> torch.Tensor:
         dev = x.device
         scene = scene.to(device=dev, dtype=work)
         b, _, hgt, wid = x.shape
-        diffuse = x[:, CHANNEL_SLICES["diffuse"]].clamp(0.0, 1.0).unsqueeze(1)
-        normal = _unit(x[:, CHANNEL_SLICES["normal"]], dim=1).unsqueeze(1)
+        diffuse = x[:, CHANNEL_SLICES["diffuse"]].clamp(0.0, 1.0)
+        normal = _unit(x[:, CHANNEL_SLICES["normal"]], dim=1)
         rough = x[:, CHANNEL_SLICES["roughness"]].clamp(0.0, 1.0)
-        alpha = roughness_to_alpha(rough).clamp_min(ALPHA_MIN).unsqueeze(1)
-        specular = x[:, CHANNEL_SLICES["specular"]].clamp(0.0, 1.0).unsqueeze(1)
-        pts = surface_points(hgt, wid, device=dev, dtype=work)[None, None]  # (1, 1, 3, H, W)
-        wo = _unit(scene.camera[:, None, :, None, None] - pts, dim=2)
+        alpha = roughness_to_alpha(rough).clamp_min(ALPHA_MIN)
+        specular = x[:, CHANNEL_SLICES["specular"]].clamp(0.0, 1.0)
+        pts = surface_points(hgt, wid, device=dev, dtype=work)  # (3, H, W)
+        px, py = pts[0, :1, :], pts[1, :, :1]  # (1, W) columns, (H, 1) rows
+        wo = _unit(scene.camera[:, :, None, None] - pts[None], dim=1)  # (B, 3, H, W)
+        n_wo = _dot1(normal, wo)
+        n_v = n_wo.clamp_min(0.0)
+        flat_n, flat_wo = normal.reshape(b, 3, -1), wo.reshape(b, 3, -1)
+        n_pts = normal[:, :1] * px + normal[:, 1:2] * py  # n·p (p has z = 0)
+        wo_pts = wo[:, :1] * px + wo[:, 1:2] * py
+
+        def dots(vectors: torch.Tensor, flat: torch.Tensor) -> torch.Tensor:
+            """``(B, L, 3)`` constant vectors · a per-pixel ``(B, 3, H·W)`` field -> ``(B, L, H, W)``."""
+            return torch.bmm(vectors, flat).reshape(b, -1, hgt, wid)
 
         out = torch.zeros(b, 3, hgt, wid, device=dev, dtype=work)
         points = _active(scene.light_intensity.detach().abs().sum(-1) > 0)
         for start in range(0, points.numel(), _LIGHT_CHUNK):
             idx = points[start:start + _LIGHT_CHUNK]
-            pos = scene.light_pos[:, idx, :, None, None]
-            to_light = pos - pts
-            dist2 = _dot(to_light, to_light).clamp_min(1e-12)
-            wi = to_light * torch.rsqrt(dist2)
-            irr = scene.light_intensity[:, idx, :, None, None] / dist2
-            axis = _unit(scene.light_axis[:, idx], dim=-1)[..., None, None]
-            cos_axis = (-_dot(wi, axis)).clamp_min(1e-12)
-            # exp(e·log c) rather than c**e: e = 0 gives 1 with a finite gradient.
-            cone = torch.exp(scene.light_exponent[:, idx, None, None, None] * torch.log(cos_axis))
-            out = out + _shade(normal, diffuse, specular, alpha, wo, wi, irr * cone)
+            pos = scene.light_pos[:, idx]  # (B, L, 3)
+            lx, ly, lz = (pos[..., i, None, None] for i in range(3))
+            dist2 = ((lx - px) ** 2 + (ly - py) ** 2 + lz * lz).clamp_min(1e-12)  # (B, L, H, W)
+            inv_d = torch.rsqrt(dist2)
+            # l = (pos − p) / d, so n·l = (n·pos − n·p) / d and v·l likewise.
+            n_l = (dots(pos, flat_n) - n_pts) * inv_d
+            wo_wi = (dots(pos, flat_wo) - wo_pts) * inv_d
+            falloff = inv_d * inv_d
+            exponent = scene.light_exponent[:, idx, None, None]
+            if exponent.requires_grad or bool((exponent != 0).any()):
+                axis = _unit(scene.light_axis[:, idx], dim=-1)
+                ax, ay, az = (axis[..., i, None, None] for i in range(3))
+                cos_axis = (-(ax * (lx - px) + ay * (ly - py) + az * lz) * inv_d).clamp_min(1e-12)
+                # exp(e·log c) rather than c**e: e = 0 gives 1 with a finite gradient.
+                falloff = falloff * torch.exp(exponent * torch.log(cos_axis))
+            out = out + _shade(diffuse, specular, alpha, n_v, n_wo, n_l, wo_wi,
+                               scene.light_intensity[:, idx], falloff)
         dirs = _active(scene.dir_irradiance.detach().abs().sum(-1) > 0)
         for start in range(0, dirs.numel(), _LIGHT_CHUNK):
             idx = dirs[start:start + _LIGHT_CHUNK]
-            wi = _unit(scene.dir_direction[:, idx], dim=-1)[..., None, None]
-            irr = scene.dir_irradiance[:, idx, :, None, None]
-            out = out + _shade(normal, diffuse, specular, alpha, wo, wi, irr)
+            wi = _unit(scene.dir_direction[:, idx], dim=-1)  # (B, L, 3)
+            out = out + _shade(diffuse, specular, alpha, n_v, n_wo, dots(wi, flat_n), dots(wi, flat_wo),
+                               scene.dir_irradiance[:, idx], None)
         return out
 
 
