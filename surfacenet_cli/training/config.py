@@ -37,7 +37,7 @@ key                        meaning
                            ``weight_decay``, ``grad_clip`` (0 = off)
 ``ema_decay``              exponential moving average of the generator weights, updated after
                            every step (0 = off; e.g. 0.999 averages over ~1000 steps, after a
-                           warm-up, ``Trainer.ema_decay_now``); when on,
+                           warm-up, ``GanStep.ema_decay_now``); when on,
                            validation, ``best.pt`` and exports use the average
 ``schedule.*``             ``type`` constant|cosine|step, ``warmup_steps`` (linear from 0),
                            ``min_lr_ratio`` (cosine floor), ``milestones``/``gamma`` (step)

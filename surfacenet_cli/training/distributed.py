@@ -3,7 +3,7 @@
 ``torchrun`` (or any launcher) exports ``RANK``, ``WORLD_SIZE``, ``LOCAL_RANK``, ``MASTER_ADDR`` and
 ``MASTER_PORT``; without them training runs as a single process and every helper here is a no-op.
 The backend is ``nccl`` on CUDA and ``gloo`` on CPU. Each process draws its own data from
-``(seed, step, rank)`` (see :mod:`surfacenet_cli.training.trainer`), which plays the role of a
+``(seed, step, rank)`` (see :mod:`surfacenet_cli.training.seeding`), which plays the role of a
 distributed sampler for the infinite, procedurally seeded data stream; only rank 0 writes
 checkpoints, logs and snapshots.
 """

@@ -84,7 +84,7 @@ def test_two_process_ddp_ends_with_identical_weights(tmp_path):
         assert torch.equal(value, r0["generator"][key])
     # The weights moved away from the common initialisation (the steps did train).
     from surfacenet_cli.training.networks import build_generator
-    from surfacenet_cli.training.trainer import derive_seed
+    from surfacenet_cli.training.seeding import derive_seed
 
     torch.manual_seed(derive_seed(cfg["seed"], "init"))  # the trainer's initialisation
     init = build_generator(cfg["generator"]).state_dict()

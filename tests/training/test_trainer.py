@@ -23,7 +23,10 @@ import torch
 from surfacenet_cli.errors import InputError, ModelError
 from surfacenet_cli.training import config as tc
 from surfacenet_cli.training.checkpoint import load_checkpoint, save_checkpoint, slim_checkpoint
-from surfacenet_cli.training.trainer import ProceduralPool, Trainer, derive_seed, lr_factor
+from surfacenet_cli.training.seeding import derive_seed
+from surfacenet_cli.training.step import lr_factor
+from surfacenet_cli.training.stream import ProceduralPool
+from surfacenet_cli.training.trainer import Trainer
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -629,7 +632,7 @@ def test_averaged_checkpoint_is_the_float64_mean_of_the_generators(tmp_path):
 
 def test_normal_remixing_changes_only_the_normals_of_the_chosen_share():
     from surfacenet_cli.conventions import CHANNEL_SLICES
-    from surfacenet_cli.training.trainer import DataStream
+    from surfacenet_cli.training.stream import DataStream
 
     def part(**augment):
         cfg = tc.load_config(preset_name="tiny-test",
@@ -717,3 +720,37 @@ def test_weight_average_is_checkpointed_resumed_and_exported(tmp_path):
     assert state["generator_ema"] is None and inference_weights(state) is state["generator"]
     with pytest.raises(InputError, match="ema_decay must be in"):
         tc.load_config(preset_name="tiny-test", overrides=["ema_decay=1"])
+
+
+# ------------------------------------------------------------------------------ step profiling
+
+
+def test_profiled_steps_time_every_part_and_train_the_same(tmp_path):
+    from surfacenet_cli.training.step import TIMED_PARTS
+
+    changes = {"steps": 2, "ema_decay": 0.9, "validation": {"every": 0}, "loss": {"rendering_weight": 1.0}}
+    cfg = with_data(tmp_path / "data", **changes)
+    trainer = Trainer(cfg, tmp_path / "direct")
+    batch = trainer.data.batch(0, 2, 2)
+    timings: dict[str, float] = {}
+    start = time.perf_counter()
+    losses = trainer.train_step(batch, timings=timings)
+    wall = time.perf_counter() - start
+    # Every part runs with adversarial + real photos + rendering loss + weight average on.
+    assert set(timings) == set(TIMED_PARTS), timings
+    assert all(v >= 0.0 for v in timings.values())
+    assert sum(timings.values()) <= wall
+    assert {"d", "adv_syn", "adv_real", "render", "total"} <= set(losses)
+
+    reports: dict[str, list] = {"on": [], "off": []}
+    for mode in reports:
+        run = Trainer(cfg, tmp_path / mode)
+        run.run(profile=mode == "on", on_step=reports[mode].append)
+    for on, off in zip(reports["on"], reports["off"], strict=True):
+        assert off.timings is None
+        assert set(on.timings) == {"data", *TIMED_PARTS}
+        assert all(v >= 0.0 for v in on.timings.values()) and sum(on.timings.values()) <= on.seconds
+        assert on.timings["data"] <= on.seconds
+        assert on.losses == off.losses  # profiling changes no result
+    a, b = (load_checkpoint(tmp_path / mode / "last.pt") for mode in ("on", "off"))
+    assert all(torch.equal(v, b["generator"][k]) for k, v in a["generator"].items())

@@ -1,0 +1,387 @@
+"""The training data: labeled sources, the procedural pool, real photos, and the per-step batch.
+
+:meth:`DataStream.batch` is a pure function of ``(seed, rank, step)`` (:mod:`.seeding`), so the
+stream has no iterator state to checkpoint. Its CPU part (:meth:`DataStream.materials`) can run in
+loader workers; the photos are rendered on the training device (:meth:`DataStream.finish`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from ..conventions import CHANNEL_SLICES
+from ..errors import DatasetError, InputError
+from .seeding import BIG_INDEX, derive_seed, randint_below, step_generator
+
+__all__ = ["ProceduralPool", "MaterialBank", "Batch", "DataStream", "load_split"]
+
+
+class ProceduralPool:
+    """A pool of procedural materials refreshed gradually, as a pure function of the step.
+
+    Refresh event ``e = 1, 2, ...`` happens at step ``e · refresh_every`` and regenerates slot
+    ``(e - 1) mod pool_size``; slot ``j``'s content at any step is determined by
+    ``(seed, rank, j, generation)``, so a resumed run rebuilds exactly the pool it had. Materials
+    come from :class:`datasets.ProceduralDataset` (which can also keep them in ``cache_dir``).
+    """
+
+    def __init__(self, seed: int, rank: int, *, pool_size: int, resolution: int, refresh_every: int,
+                 crop_size: int, families: Sequence[str] | None = None, cache_dir: str | None = None):
+        from .datasets import ProceduralDataset
+
+        if pool_size < 1 or refresh_every < 0:
+            raise InputError("procedural source needs pool_size >= 1 and refresh_every >= 0")
+        try:
+            self.maker = ProceduralDataset(size=resolution, crop_size=min(crop_size, resolution),
+                                           families=families, cache_dir=cache_dir, image="none")
+        except ValueError as exc:
+            raise InputError(f"procedural source: {exc}") from None
+        self.seed, self.rank = seed, rank
+        self.pool_size, self.refresh_every = pool_size, refresh_every
+        self.slots: list[torch.Tensor | None] = [None] * pool_size
+        self.generations = [-1] * pool_size
+        self.names = [""] * pool_size
+        self.generated = 0  # materials made so far (for speed reports)
+
+    def generation(self, slot: int, step: int) -> int:
+        if self.refresh_every <= 0:
+            return 0
+        events = step // self.refresh_every
+        return 0 if events < slot + 1 else (events - slot - 1) // self.pool_size + 1
+
+    def advance(self, step: int) -> None:
+        """Bring every slot to its content at ``step``."""
+        for slot in range(self.pool_size):
+            gen = self.generation(slot, step)
+            if self.generations[slot] != gen:
+                mseed = derive_seed(self.seed, self.rank, "procedural", slot, gen) % (2**31)
+                self.slots[slot] = self.maker.material(mseed).to(torch.float16)
+                self.names[slot] = f"procedural_{mseed}"
+                self.generations[slot] = gen
+                self.generated += 1
+
+    def __len__(self) -> int:
+        return self.pool_size
+
+    def maps(self, index: int) -> torch.Tensor:
+        return self.slots[index]
+
+
+class MaterialBank:
+    """Ground-truth materials kept in memory (by :class:`datasets.MaterialDataset`)."""
+
+    def __init__(self, name: str, dataset: Any):
+        self.name = name
+        self.dataset = dataset
+
+    def __len__(self) -> int:
+        return len(self.dataset.maps)
+
+    def maps(self, index: int) -> torch.Tensor:
+        return self.dataset.maps[index]
+
+    @property
+    def names(self) -> list[str]:
+        return self.dataset.names
+
+
+def _resolve(root: Path, path: str | os.PathLike) -> Path:
+    p = Path(path).expanduser()
+    return p if p.is_absolute() else root / p
+
+
+def load_split(config: Mapping[str, Any]) -> dict[str, Any] | None:
+    """The JSON object in ``config.data.split_file`` (``train`` / ``validation`` names per set,
+    ``real_holdout`` photos), or ``None`` when no split file is set."""
+    split_file = config["data"].get("split_file")
+    if not split_file:
+        return None
+    path = Path(split_file)
+    try:
+        doc = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise InputError(f"{path}: split file not found (set data.split_file=null to train without one)") from None
+    except (OSError, json.JSONDecodeError) as exc:
+        raise InputError(f"{path}: cannot read split file ({exc})") from None
+    if not isinstance(doc, dict):
+        raise InputError(f"{path}: a split file must hold a JSON object")
+    return doc
+
+
+def _train_names(spec: Mapping[str, Any], split: Mapping[str, Any] | None) -> tuple[list[str] | None, set[str]]:
+    """Names to keep (None = all) and names to drop for one labeled source."""
+    key = spec.get("split")
+    include = spec.get("include")
+    exclude = set(spec.get("exclude", []))
+    if split is not None and key:
+        exclude |= set(split.get("validation", {}).get(key, []))
+        if include is None and key in split.get("train", {}):
+            include = list(split["train"][key])
+    return (None if include is None else [n for n in include if n not in exclude]), exclude
+
+
+def _load_bank(spec: Mapping[str, Any], root: Path, split: Mapping[str, Any] | None, crop: int) -> MaterialBank:
+    from .datasets import MaterialDataset
+    from .materials import load_materials
+
+    path = _resolve(root, spec["path"])
+    include, exclude = _train_names(spec, split)
+    max_size = int(spec.get("max_size", max(2 * crop, 512)))
+    materials, _ = load_materials(path, names=include, max_size=max_size, on_skip=lambda message: None)
+    materials = [m for m in materials if m.name not in exclude]
+    if not materials:
+        raise DatasetError(f"{path}: no training materials left after the split")
+    dataset = MaterialDataset(materials, crop_size=crop, image="none")
+    return MaterialBank(f"{spec['type']}:{path}", dataset)
+
+
+def _load_photos(folders: Sequence[Mapping[str, Any]], root: Path, split: Mapping[str, Any] | None,
+                 crop: int, seed: int) -> Any:
+    """The unlabeled real photos (``datasets.RealPhotoDataset``), minus the split's ``real_holdout``."""
+    from .datasets import RealPhotoDataset, list_images
+
+    holdout = {Path(p) for p in (split or {}).get("real_holdout", [])}
+    files: list[Path] = []
+    for spec in folders:
+        base = _resolve(root, spec["path"])
+        for file in list_images(base):
+            rel = {file.relative_to(parent) for parent in (base, base.parent) if file.is_relative_to(parent)}
+            if not holdout & rel:
+                files.append(file)
+    if not files:
+        raise DatasetError("no real photos found in data.real_photos (or set loss.real_stream=false)")
+    # Items are addressed by a huge random index: item i is a fixed function of (seed, i), so a
+    # per-step random index makes the stream deterministic and resumable.
+    return RealPhotoDataset(files, crop_size=crop, seed=seed, samples_per_epoch=BIG_INDEX, on_skip=lambda message: None)
+
+
+@dataclass
+class Batch:
+    """One step's data on the device.
+
+    Attributes:
+        svbrdf: ``(B, 10, c, c)`` ground-truth maps in the conventions.
+        image: ``(B, 3, c, c)`` rendered photos, sRGB in [0, 1].
+        real: ``(Br, 3, c, c)`` unlabeled real photos, sRGB in [0, 1], or ``None``.
+        names: the material name of each synthetic sample.
+    """
+
+    svbrdf: torch.Tensor
+    image: torch.Tensor
+    real: torch.Tensor | None
+    names: list[str] = field(default_factory=list)
+
+
+class DataStream:
+    """The training data: a weighted mix of labeled sources and a stream of real photos.
+
+    ``batch(step)`` is a pure function of ``(seed, rank, step)`` (see the module docstring):
+    each sample picks a source by weight and a material uniformly, then a random window, flips
+    and quarter turns (:func:`datasets.augment`); the batch is rendered on the device under random
+    scenes (:func:`datasets.render_inputs`).
+    """
+
+    def __init__(self, config: Mapping[str, Any], *, rank: int, device: torch.device):
+        self.config = config
+        self.rank = rank
+        self.device = device
+        self.seed = int(config["seed"])
+        data = config["data"]
+        root = Path(data["root"]).expanduser()
+        split = load_split(config)
+        crop = int(config["crop_size"])
+        self.crop = crop
+        self.sources: list[MaterialBank | ProceduralPool] = []
+        weights = []
+        for spec in data["sources"]:
+            weight = float(spec.get("weight", 1.0))
+            if weight <= 0:
+                continue
+            if spec["type"] == "procedural":
+                source: MaterialBank | ProceduralPool = ProceduralPool(
+                    self.seed, rank, pool_size=int(spec.get("pool_size", 64)),
+                    resolution=int(spec.get("resolution", max(crop, 256))),
+                    refresh_every=int(spec.get("refresh_every", 1)), crop_size=crop,
+                    families=spec.get("families"), cache_dir=spec.get("cache_dir"),
+                )
+            else:
+                source = _load_bank(spec, root, split, crop)
+            self.sources.append(source)
+            weights.append(weight)
+        self.weights = torch.tensor(weights, dtype=torch.float64)
+        real_on = bool(config["loss"]["adversarial"]) and bool(config["loss"]["real_stream"])
+        self.photos = None
+        if real_on and data["real_photos"]:
+            self.photos = _load_photos(data["real_photos"], root, split, crop, derive_seed(self.seed, rank, "real"))
+        aug = data.get("augment", {})
+        self.flips, self.rotations = bool(aug.get("flip", True)), bool(aug.get("rotate", True))
+        self.scale_range = tuple(float(v) for v in aug.get("scale_range", (1.0, 1.0)))
+        self.albedo_gain = tuple(float(v) for v in aug.get("albedo_gain", (1.0, 1.0)))
+        self.albedo_saturation = tuple(float(v) for v in aug.get("albedo_saturation", (1.0, 1.0)))
+        self.swap_normals = float(aug.get("swap_normals", 0.0))
+        self.flat_normals = float(aug.get("flat_normals", 0.0))
+        self.scenes = dict(data.get("scenes", {}))
+
+    def summary(self) -> dict[str, Any]:
+        """What the stream draws from (goes into checkpoints and exported models)."""
+        out = []
+        for source, weight in zip(self.sources, self.weights.tolist(), strict=True):
+            if isinstance(source, ProceduralPool):
+                out.append({"type": "procedural", "weight": weight, "pool_size": source.pool_size})
+            else:
+                out.append({"type": source.name, "weight": weight, "materials": len(source)})
+        return {"sources": out, "real_photos": 0 if self.photos is None else len(self.photos.images)}
+
+    def materials(self, step: int, batch_size: int, real_batch_size: int) -> dict[str, Any]:
+        """The CPU part of step ``step``'s batch: augmented maps and real-photo crops (no rendering).
+
+        Returns ``{"step", "svbrdf": (B, 10, c, c), "real": (Br, 3, c, c) or None, "names"}``,
+        a pure function of ``(seed, rank, step)`` (safe to compute in loader workers).
+        """
+        for source in self.sources:
+            if isinstance(source, ProceduralPool):
+                source.advance(step)
+        g = step_generator(self.seed, step, self.rank, "data")
+        picks = torch.multinomial(self.weights, batch_size, replacement=True, generator=g).tolist()
+        samples, names = [], []
+        for i in picks:
+            maps, name = self._sample(i, g)
+            samples.append(maps)
+            names.append(name)
+        if self.swap_normals > 0 or self.flat_normals > 0:
+            samples, names = self._remix_normals(samples, names, step)
+        real = None
+        if self.photos is not None and real_batch_size > 0:
+            rg = step_generator(self.seed, step, self.rank, "real")
+            real = torch.stack([self.photos[int(torch.randint(BIG_INDEX, (), generator=rg))]["image"]
+                                for _ in range(real_batch_size)])
+        return {"step": step, "svbrdf": torch.stack(samples), "real": real, "names": names}
+
+    def _sample(self, source_index: int, g: torch.Generator) -> tuple[torch.Tensor, str]:
+        """One augmented ``(10, c, c)`` crop of a material drawn uniformly from a source, and its name."""
+        from .datasets import augment
+
+        source = self.sources[source_index]
+        k = randint_below(g, len(source))
+        maps, _ = augment(source.maps(k).float(), crop_size=self.crop, generator=g,
+                          scale_range=self.scale_range, flips=self.flips, rotations=self.rotations,
+                          albedo_gain=self.albedo_gain, albedo_saturation=self.albedo_saturation)
+        return maps, source.names[k]
+
+    def _remix_normals(self, samples: list[torch.Tensor], names: list[str],
+                       step: int) -> tuple[list[torch.Tensor], list[str]]:
+        """Flatten (``flat_normals``) or swap for another material's (``swap_normals``) the normals
+        of a random share of the samples (:func:`datasets.with_normals`). Draws come from their own
+        stream, so turning this on leaves every other draw of the step unchanged."""
+        from .datasets import with_normals
+
+        g = step_generator(self.seed, step, self.rank, "normals")
+        out_samples, out_names = [], []
+        for maps, name in zip(samples, names, strict=True):
+            u = float(torch.rand((), generator=g))
+            if u < self.flat_normals:
+                maps, name = with_normals(maps, None), f"{name}+flat"
+            elif u < self.flat_normals + self.swap_normals:
+                i = int(torch.multinomial(self.weights, 1, generator=g))
+                donor, donor_name = self._sample(i, g)
+                maps = with_normals(maps, donor[CHANNEL_SLICES["normal"]])
+                name = f"{name}+normals:{donor_name}"
+            out_samples.append(maps)
+            out_names.append(name)
+        return out_samples, out_names
+
+    def render(self, part: dict[str, Any]) -> dict[str, Any]:
+        """Add the rendered photos (``image``) to a :meth:`materials` part, on its tensors' device."""
+        g = step_generator(self.seed, part["step"], self.rank, "scene")
+        return {**part, "image": _render_inputs(part["svbrdf"], g, self.scenes)}
+
+    def finish(self, part: Mapping[str, Any]) -> Batch:
+        """Move :meth:`materials`' output to the device and render its photos there (unless a
+        loader worker already rendered them on the CPU)."""
+        svbrdf = part["svbrdf"].to(self.device, non_blocking=True)
+        if part.get("image") is not None:
+            image = part["image"].to(self.device, non_blocking=True)
+        else:
+            image = self.render({**part, "svbrdf": svbrdf})["image"]
+        real = None if part["real"] is None else part["real"].to(self.device, non_blocking=True)
+        return Batch(svbrdf=svbrdf, image=image, real=real, names=list(part["names"]))
+
+    def batch(self, step: int, batch_size: int, real_batch_size: int) -> Batch:
+        """Step ``step``'s batch on the device (see the class docstring)."""
+        return self.finish(self.materials(step, batch_size, real_batch_size))
+
+    def loader(self, start: int, end: int, batch_size: int, real_batch_size: int,
+               workers: int) -> Iterator[Batch]:
+        """Batches of steps ``start .. end - 1`` in order.
+
+        ``workers`` > 0 prepares the CPU part in that many loader processes: for a GPU the maps and
+        crops (rendering stays on the GPU); for CPU training also the rendering, so that one worker
+        overlaps the next batch with the current step (worth it with a free core: ``--threads 1``
+        plus one worker on two cores). The batches are the same with or without workers."""
+        if workers <= 0:
+            for step in range(start, end):
+                yield self.batch(step, batch_size, real_batch_size)
+            return
+        from torch.utils.data import DataLoader
+
+        steps = _Steps(self, start, end, batch_size, real_batch_size, render=self.device.type == "cpu")
+        loader = DataLoader(steps, batch_size=None, shuffle=False, num_workers=workers,
+                            pin_memory=self.device.type == "cuda", prefetch_factor=2,
+                            worker_init_fn=_ignore_stop_signals)
+        for part in loader:
+            yield self.finish(part)
+
+
+def _ignore_stop_signals(worker_id: int) -> None:
+    # Ctrl-C reaches the whole process group: the main process stops the run cleanly and ends
+    # its workers; a worker dying of the signal first would break the batch it is making.
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
+
+class _Steps(torch.utils.data.Dataset):
+    """Steps ``start .. end - 1`` as a map-style dataset of :meth:`DataStream.materials` parts."""
+
+    def __init__(self, stream: DataStream, start: int, end: int, batch_size: int, real_batch_size: int,
+                 render: bool):
+        self.stream, self.start, self.end = stream, start, end
+        self.batch_size, self.real_batch_size, self.render = batch_size, real_batch_size, render
+
+    def __len__(self) -> int:
+        return max(0, self.end - self.start)
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        part = self.stream.materials(self.start + index, self.batch_size, self.real_batch_size)
+        return self.stream.render(part) if self.render else part
+
+
+def _render_inputs(svbrdf: torch.Tensor, g: torch.Generator, scenes: Mapping[str, Any]) -> torch.Tensor:
+    """Rendered training photos for a batch of maps, on their device (sRGB in [0, 1]).
+
+    Flash-lit and naturally lit items are rendered in two calls of :func:`datasets.render_inputs`:
+    a mixed batch pads every item's light list to the natural scenes' many lights, which costs
+    about ten times a flash render for the flash items too.
+    """
+    from .datasets import render_inputs
+
+    options = dict(scenes)
+    fraction = float(options.pop("natural_fraction", 0.0))
+    natural = torch.rand(svbrdf.shape[0], generator=g) < fraction
+    out = torch.empty(svbrdf.shape[0], 3, *svbrdf.shape[2:], device=svbrdf.device)
+    with torch.no_grad(), torch.autocast(svbrdf.device.type, enabled=False):
+        for mask, share in ((~natural, 0.0), (natural, 1.0)):
+            if bool(mask.any()):
+                idx = mask.nonzero().flatten().to(svbrdf.device)
+                photo = render_inputs(svbrdf[idx], generator=g, natural_fraction=share, **options)
+                out[idx] = photo.float().clamp(0.0, 1.0)
+    return out
+
