@@ -188,7 +188,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         # Cheap next to a step; a continued 0.2.1 run only looked right as a mean of checkpoints.
         "ema_decay": 0.999,
         "schedule": {"type": "cosine", "warmup_steps": 200, "min_lr_ratio": 0.05},
-        # The shipped model's recipe (models/surfacenet-compact.md): alpha 0.2 let the discriminator
+        # The shipped model's recipe (models/surfacenet-compact.md, docs/training-log.md): alpha 0.2 let the discriminator
         # win within a few hundred steps; normals weigh 4 and a rendering loss is added, because
         # per-map L1 alone kept them flat for thousands of steps.
         "loss": {"adversarial_start": 500, "alpha": 0.015, "map_weights": {"normal": 4.0},

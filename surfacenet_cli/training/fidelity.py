@@ -43,7 +43,7 @@ __all__ = [
 
 @dataclass(frozen=True)
 class FidelityConvention:
-    """The global conventions under which our renders match the authors' (see docs/readme/renderer.md).
+    """The global conventions under which our renders match the authors' (see docs/renderer.md).
 
     Attributes:
         fov_deg: camera full field of view; the camera is at height ``1 / tan(fov / 2)``

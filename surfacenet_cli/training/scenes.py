@@ -282,7 +282,7 @@ class FlashSpread:
 
     # Defaults: fitted to the 16 des19 reference renders by `surfacenet fidelity` (camera and flash
     # move together over the patch; a distant ambient light in 10 of 16 images). Mean positions are
-    # centred and x/y pooled, since training flips and rotates the maps; see docs/readme/renderer.md.
+    # centred and x/y pooled, since training flips and rotates the maps; see docs/renderer.md.
     offset_xy_mean: tuple[float, float] = (0.0, 0.0)
     offset_xy_std: tuple[float, float] = (0.05, 0.05)
     height_ratio_mean: float = 0.54

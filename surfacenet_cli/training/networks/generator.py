@@ -115,7 +115,7 @@ GENERATORS: dict[str, GeneratorConfig] = {
         name="resnet50", block="bottleneck", layers=(3, 4, 6, 3), widths=(64, 128, 256, 512), stem=64,
         aspp_channels=256, aspp_dropout=0.5, decoder_channels=(256, 256, 256), refine_blocks=1,
     ),
-    # CPU default: a narrow ResNet-18-like atrous trunk; see docs/readme/model.md for the measurements
+    # CPU default: a narrow ResNet-18-like atrous trunk; see docs/architecture.md for the measurements
     # that chose it. Its state_dict names are frozen: trained checkpoints must keep loading.
     "compact": GeneratorConfig(
         name="compact", block="basic", layers=(2, 2, 2, 2), widths=(32, 64, 128, 128), stem=32,
