@@ -6,8 +6,10 @@ checked against the contract when the model is loaded, so a wrong model fails at
 :class:`~surfacenet_cli.errors.ModelError` naming the file instead of deep inside a batch.
 
 Model resolution (:func:`resolve_model_path`): ``--model PATH`` > environment variable
-``SURFACENET_MODEL`` > the shipped default ``models/surfacenet-compact.onnx`` (the repository's
-``models/`` folder, beside the package).
+``SURFACENET_MODEL`` > the shipped default ``surfacenet-compact.onnx`` (:func:`default_model_path`:
+the copy installed inside the package, ``surfacenet_cli/models/``, which a wheel or a
+non-editable install carries; else the source checkout's ``models/`` beside the package, which is
+where an editable install or ``PYTHONPATH=checkout`` finds it).
 
 Numpy and onnxruntime only: part of the capture path.
 """
@@ -31,6 +33,7 @@ from .errors import ModelError
 __all__ = [
     "MODEL_ENV_VAR",
     "DEFAULT_MODEL_NAME",
+    "default_model_candidates",
     "default_model_path",
     "resolve_model_path",
     "Generator",
@@ -46,9 +49,26 @@ DEFAULT_MODEL_NAME = "surfacenet-compact.onnx"
 _ROW_CHUNK = 256
 
 
+def default_model_candidates() -> tuple[Path, Path]:
+    """Where the shipped model is looked for, in order.
+
+    1. ``surfacenet_cli/models/surfacenet-compact.onnx``: the copy that ``setup.py`` puts into the
+       package when a wheel is built (installed wheels, non-editable ``pip install .``);
+    2. ``models/surfacenet-compact.onnx`` in the folder above the package: its one committed
+       copy, in a source checkout (editable installs, ``PYTHONPATH=checkout``).
+    """
+    package = Path(__file__).resolve().parent
+    return package / "models" / DEFAULT_MODEL_NAME, package.parent / "models" / DEFAULT_MODEL_NAME
+
+
 def default_model_path() -> Path:
-    """The shipped model: ``models/surfacenet-compact.onnx`` in the folder above the package."""
-    return Path(__file__).resolve().parent.parent / "models" / DEFAULT_MODEL_NAME
+    """The shipped model: the first of :func:`default_model_candidates` that is a file.
+
+    When neither is, the installed location (the first), which :func:`resolve_model_path`
+    reports as not installed.
+    """
+    candidates = default_model_candidates()
+    return next((p for p in candidates if p.is_file()), candidates[0])
 
 
 def resolve_model_path(explicit: str | os.PathLike[str] | None = None) -> tuple[Path, str]:

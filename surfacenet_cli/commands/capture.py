@@ -57,7 +57,7 @@ def _one_line(source: str, message: str) -> str:
 @click.option("--format", "fmt", type=click.Choice(tuple(FORMATS)), default="png", show_default=True,
               help="png: 8-bit, png16: 16-bit PNG, tiff: 16-bit TIFF, exr: half float, exr32: float.")
 @click.option("--model", "model", type=click.Path(dir_okay=True, path_type=Path),
-              help="ONNX generator. Default: $SURFACENET_MODEL, else models/surfacenet-compact.onnx.")
+              help="ONNX generator. Default: $SURFACENET_MODEL, else the shipped surfacenet-compact.onnx.")
 @click.option("--tile", type=click.IntRange(min=8), default=None,
               help="Tile side in pixels (default: the model's advice).")
 @click.option("--overlap", type=click.IntRange(min=0), default=None,

@@ -49,7 +49,7 @@ def _write_json_atomically(path: Path, doc: dict) -> None:
 @click.option("--inputs", "inputs", type=click.Path(file_okay=False, path_type=Path),
               help="Photos paired with --data's strips by name (des19 input/ layout: first square tile).")
 @click.option("--model", "model", type=click.Path(path_type=Path),
-              help="ONNX generator. Default: $SURFACENET_MODEL, else models/surfacenet-compact.onnx.")
+              help="ONNX generator. Default: $SURFACENET_MODEL, else the shipped surfacenet-compact.onnx.")
 @click.option("--predictions", "predictions", type=click.Path(file_okay=False, path_type=Path),
               help="Instead of running a model: a folder of predicted maps {name}_{map}.{ext} (capture's output).")
 @click.option("--lighting", type=click.Choice(_LIGHTING_CHOICES), default="flash", show_default=True,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import re
 
 import numpy as np
 import pytest
@@ -98,9 +99,32 @@ def test_model_resolution_order(tmp_path, monkeypatch):
 
 
 def test_default_model_path_is_the_repository_models_folder():
+    # Run from a checkout (no wheel-built copy inside the package): the committed models/ copy.
     path = session_module.default_model_path()
     assert path.name == "surfacenet-compact.onnx"
     assert (path.parent.parent / "surfacenet_cli" / "session.py").is_file()
+
+
+def test_default_model_prefers_the_copy_installed_in_the_package(tmp_path, monkeypatch):
+    # A fake layout: root/surfacenet_cli/session.py, the installed copy in root/surfacenet_cli/models/,
+    # the checkout copy in root/models/.
+    package = tmp_path / "surfacenet_cli"
+    package.mkdir()
+    monkeypatch.setattr(session_module, "__file__", str(package / "session.py"))
+    installed = package / "models" / "surfacenet-compact.onnx"
+    checkout = tmp_path / "models" / "surfacenet-compact.onnx"
+    assert session_module.default_model_candidates() == (installed, checkout)
+    monkeypatch.delenv(MODEL_ENV_VAR, raising=False)
+    with pytest.raises(ModelError, match=f"^{re.escape(str(installed))}: the default model is not installed"):
+        resolve_model_path(None)  # neither: the installed location is named
+    checkout.parent.mkdir()
+    local_generator(checkout)
+    assert resolve_model_path(None) == (checkout, "default model")
+    installed.parent.mkdir()
+    local_generator(installed)
+    assert resolve_model_path(None) == (installed, "default model")
+    checkout.unlink()
+    assert resolve_model_path(None) == (installed, "default model")
 
 
 def _srgb64(x):

@@ -8,38 +8,13 @@ import subprocess
 import sys
 from pathlib import Path
 
-from cli_helpers import random_photo
-
-# Installed as sitecustomize.py on PYTHONPATH: every `import torch` (or torch.*) fails, attempts
-# are recorded, and at exit the interpreter reports whether torch ended up in sys.modules.
-BLOCKER = '''
-import atexit, json, os, sys
-
-class _NoTorch:
-    attempts = []
-
-    def find_spec(self, name, path=None, target=None):
-        if name == "torch" or name.startswith("torch."):
-            self.attempts.append(name)
-            raise ModuleNotFoundError(f"No module named {name!r} (blocked by the test)", name=name)
-        return None
-
-_blocker = _NoTorch()
-sys.meta_path.insert(0, _blocker)
-
-@atexit.register
-def _report():
-    loaded = sorted(m for m in sys.modules if m == "torch" or m.startswith("torch."))
-    with open(os.environ["NO_TORCH_REPORT"], "w") as f:
-        json.dump({"loaded": loaded, "attempts": _blocker.attempts,
-                   "surfacenet": sorted(m for m in sys.modules if m.startswith("surfacenet_cli"))}, f)
-'''
+from cli_helpers import TORCH_BLOCKER, random_photo
 
 
 def test_capture_without_torch(tmp_path, model):
     site = tmp_path / "site"
     site.mkdir()
-    (site / "sitecustomize.py").write_text(BLOCKER)
+    (site / "sitecustomize.py").write_text(TORCH_BLOCKER)
     report = tmp_path / "report.json"
     photo = random_photo(tmp_path / "p.png")
     env = {k: v for k, v in os.environ.items() if k not in ("SURFACENET_MODEL", "PYTHONPATH")}
