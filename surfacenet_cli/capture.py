@@ -31,7 +31,9 @@ No partial outputs
     All maps of a photo are computed before anything is written, written to hidden temporary
     files in the target folder, and only renamed onto their final names when every map has
     been written. If one map fails, the temporary files are removed and no existing file is
-    touched.
+    touched. A run killed outright (SIGKILL) cannot remove them; their names carry host and pid
+    (:func:`surfacenet_cli.io.temp_path`), and the next run writing into that folder removes
+    those whose writer is gone (:func:`remove_interrupted_writes`), never those of a live run.
 
 Numpy-only: part of the capture path.
 """
@@ -39,7 +41,6 @@ Numpy-only: part of the capture path.
 from __future__ import annotations
 
 import os
-import secrets
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -51,7 +52,7 @@ import numpy as np
 from . import __version__
 from .conventions import DEFAULT_NORMAL_CONVENTION, MAP_NAMES, MAPS, output_filename
 from .errors import ImageWriteError, InputError, ModelError
-from .io import get_format, is_readable_image, read_image, write_map
+from .io import get_format, is_readable_image, read_image, remove_stale_partials, temp_path, write_map
 from .session import Generator, finish_maps, output_affine
 from .symmetry import FLIP_COUNTS, flip_averaged
 from .tiling import TileGrid, plan_tiles, tiled_inference
@@ -66,6 +67,8 @@ __all__ = [
     "shard_entries",
     "output_paths",
     "find_conflicts",
+    "output_folders",
+    "remove_interrupted_writes",
     "tile_settings",
     "estimate_maps",
     "capture_image",
@@ -293,6 +296,33 @@ def find_conflicts(entries: Sequence[InputEntry], options: CaptureOptions) -> di
     return conflicts
 
 
+def output_folders(entries: Sequence[InputEntry], options: CaptureOptions) -> list[Path]:
+    """The folders a run over ``entries`` writes into (the output folder, or each photo's folder), sorted."""
+    if options.output_dir is not None:
+        return [options.output_dir]
+    return sorted({entry.path.parent for entry in entries if entry.path is not None})
+
+
+def remove_interrupted_writes(entries: Sequence[InputEntry], options: CaptureOptions) -> list[str]:
+    """Remove what killed runs of this tool left in the run's :func:`output_folders`.
+
+    See :func:`surfacenet_cli.io.remove_stale_partials`: only hidden temporary files of this
+    tool's naming whose writer is gone; files of a concurrent live run (another shard) are kept.
+    A folder that does not exist or cannot be listed is passed over (writing into it fails later
+    with its own message).
+
+    Returns:
+        The removed paths.
+    """
+    removed: list[str] = []
+    for folder in output_folders(entries, options):
+        try:
+            removed += remove_stale_partials(folder)
+        except OSError:
+            continue
+    return removed
+
+
 def tile_settings(generator: Generator, tile: int | None, overlap: int | None) -> tuple[int, int]:
     """The tile size and overlap to use: the given values, else the model's advice.
 
@@ -328,11 +358,10 @@ def _write_all(maps: Mapping[str, np.ndarray], targets: Mapping[str, Path], opti
         # Checked before anything is written: a rename onto a folder would fail half-way.
         if target.is_dir():
             raise ImageWriteError(f"{target}: a folder of that name exists")
-    token = secrets.token_hex(4)
     temps: dict[str, Path] = {}
     try:
         for name, target in targets.items():
-            temp = target.with_name(f".{target.stem}.partial-{token}{target.suffix}")
+            temp = Path(temp_path(target, "partial"))
             temps[name] = temp
             try:
                 # The blend buffer is channels-first; the writer wants channels-last rows. One

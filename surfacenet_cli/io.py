@@ -30,17 +30,32 @@ One map per file, encoded as :mod:`surfacenet_cli.conventions` specifies, in one
 fsync, then ``os.replace``; a reader never sees a partial file and a failure leaves any existing
 file untouched. :func:`read_map` inverts :func:`write_map`.
 
+Leftovers of a killed run (:func:`remove_stale_partials`)
+---------------------------------------------------------
+A process killed mid-write (SIGKILL, power loss) cannot remove its temporary files. Their names
+(:func:`temp_path`) say who wrote them: ``.{name}.{kind}-{host}-{pid}-{random}{ext}`` with
+``kind`` ``tmp`` (:func:`atomic_write`) or ``partial`` (a map of ``surfacenet capture`` waiting
+for the photo's other maps), ``host`` 8 hex digits of a hash of the machine's host name and
+``pid`` the writing process. :func:`remove_stale_partials` removes from one folder exactly the
+files of that pattern (extension ``png``, ``tif``, ``tiff``, ``exr`` or ``json``) whose writer is
+gone: on this host, when no process ``pid`` runs (a zombie counts as gone); written from another
+host (a shared folder), or named by an older version without host and pid, when the file has not
+been modified for :data:`STALE_PARTIAL_AGE_S`. A file of a live process is never removed.
+
 numpy only: this module never imports torch.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import re
 import secrets
+import socket
 import sys
 import threading
+import time
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -77,6 +92,9 @@ __all__ = [
     "decode_map",
     "write_map",
     "atomic_write",
+    "temp_path",
+    "STALE_PARTIAL_AGE_S",
+    "remove_stale_partials",
     "read_map",
 ]
 
@@ -649,10 +667,108 @@ def _encode_pixels(target: str, map_name: str, values: np.ndarray, file_format: 
     return pixels, encoding
 
 
+#: A temporary file written from another host (or by an older version, whose names carry no
+#: host and pid) is stale once unmodified for this long. A writer touches its file continuously
+#: and renames it within minutes even for the largest maps, so an hour only errs on the side of
+#: keeping files.
+STALE_PARTIAL_AGE_S = 3600.0
+
+_TEMP_KINDS = ("tmp", "partial")
+_TEMP_EXTENSIONS = ("png", "tif", "tiff", "exr", "json")
+# ``base`` may itself be a temporary name: a capture map is written through atomic_write onto
+# its ``partial`` name, so a kill at that moment leaves ``..x_normal.png.partial-….png.tmp-….png``.
+_TEMP_NAME = re.compile(
+    r"\.(?P<base>.+)\.(?:" + "|".join(_TEMP_KINDS) + r")-"
+    r"(?:(?P<host>[0-9a-f]{8})-(?P<pid>[1-9][0-9]{0,9})-)?[0-9a-f]{8}"
+    r"\.(?:" + "|".join(_TEMP_EXTENSIONS) + r")"
+)
+
+
+def _host_tag() -> str:
+    # A hash, not the name itself: host names may hold characters that do not belong in file names.
+    return hashlib.sha256(socket.gethostname().encode("utf-8", "surrogateescape")).hexdigest()[:8]
+
+
+def temp_path(target: str | os.PathLike, kind: str = "tmp") -> str:
+    """A fresh hidden temporary name beside ``target``: ``.{name}.{kind}-{host}-{pid}-{random}{ext}``.
+
+    Same folder (so ``os.replace`` onto ``target`` is atomic), same extension (so writers that
+    guess the format from the name pick the right one), and the writer's host and pid, so that
+    :func:`remove_stale_partials` can tell a killed run's leftovers from a live run's files.
+    ``kind``: ``tmp`` or ``partial``.
+    """
+    if kind not in _TEMP_KINDS:
+        raise ValueError(f"unknown temporary kind {kind!r}; valid: {', '.join(_TEMP_KINDS)}")
+    target = os.fspath(target)
+    folder, name = os.path.split(target)
+    tag = f"{_host_tag()}-{os.getpid()}-{secrets.token_hex(4)}"
+    return os.path.join(folder, f".{name}.{kind}-{tag}{os.path.splitext(name)[1]}")
+
+
+def _pid_running(pid: int) -> bool:
+    """Whether process ``pid`` of this host exists and is not a zombie (POSIX; elsewhere: assume yes)."""
+    if pid == os.getpid():
+        return True
+    if os.name != "posix":
+        return True  # os.kill(pid, 0) would terminate the process on Windows
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # it exists, run by another user
+    except (OverflowError, OSError):
+        return False  # not a valid pid of this system
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            state = f.read().rsplit(b")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return True
+    # Killed but not yet reaped by its parent: it runs no more code and writes nothing.
+    return state not in (b"Z", b"X")
+
+
+def remove_stale_partials(folder: str | os.PathLike, *, max_age_s: float = STALE_PARTIAL_AGE_S) -> list[str]:
+    """Remove the temporary files that interrupted writes of this tool left in ``folder``.
+
+    Only regular files named by :func:`temp_path` (or its untagged predecessor) are considered,
+    not subfolders. A file is removed when its writer is gone: same host and no running process
+    of its pid; another host, or no host and pid in the name, and unmodified for ``max_age_s``
+    seconds. A file whose pid runs on this host is kept whatever its age (a live run may still
+    rename it).
+
+    Returns:
+        The removed paths, sorted. A file that vanishes meanwhile (renamed by its writer) or
+        cannot be removed is skipped.
+
+    Raises:
+        OSError: ``folder`` cannot be listed.
+    """
+    folder = os.fspath(folder)
+    host, now = _host_tag(), time.time()
+    removed: list[str] = []
+    with os.scandir(folder) as entries:
+        candidates = [(e, m) for e in entries if e.name.startswith(".") and (m := _TEMP_NAME.fullmatch(e.name))]
+    for entry, match in candidates:
+        try:
+            if not entry.is_file(follow_symlinks=False):
+                continue
+            if match["host"] == host:
+                stale = not _pid_running(int(match["pid"]))
+            else:
+                stale = now - entry.stat(follow_symlinks=False).st_mtime > max_age_s
+            if stale:
+                os.remove(entry.path)
+                removed.append(entry.path)
+        except OSError:
+            continue
+    return sorted(removed)
+
+
 def atomic_write(target: str | os.PathLike, write: Callable[[str], None]) -> None:
     """Write a file so that no reader ever sees it partial: ``write(temp)`` fills a hidden temporary
-    file in the target's folder (same extension, so format-guessing writers pick the right one),
-    which is synced and renamed over ``target``.
+    file in the target's folder (:func:`temp_path`; same extension, so format-guessing writers
+    pick the right one), which is synced and renamed over ``target``.
 
     Raises:
         ImageWriteError: ``write`` raised an OSError, or the rename failed; names ``target``. The
@@ -660,9 +776,9 @@ def atomic_write(target: str | os.PathLike, write: Callable[[str], None]) -> Non
     """
     target = os.fspath(target)
     folder = os.path.dirname(target) or "."
-    name = os.path.basename(target)
-    # Same folder, hence same filesystem: os.replace is atomic.
-    temp = os.path.join(folder, f".{name}.tmp-{secrets.token_hex(4)}{os.path.splitext(name)[1]}")
+    # Same folder, hence same filesystem: os.replace is atomic. The name carries host and pid for
+    # remove_stale_partials, should this process be killed before it can remove the file.
+    temp = temp_path(target, "tmp")
     try:
         write(temp)
         _fsync(temp)

@@ -95,6 +95,7 @@ def capture(paths, output_dir, recursive, maps, fmt, model, tile, overlap, batch
         capture_image,
         collect_inputs,
         find_conflicts,
+        remove_interrupted_writes,
         shard_entries,
         tile_settings,
     )
@@ -148,6 +149,11 @@ def capture(paths, output_dir, recursive, maps, fmt, model, tile, overlap, batch
             output_dir.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             fail_all(f"{output_dir}: cannot create the output folder: {exc.strerror or exc}")
+    # Before --skip-existing looks at anything: a killed run's partial files go even when every
+    # photo is then skipped.
+    removed = remove_interrupted_writes(entries, options)
+    if removed and not quiet:
+        click.echo(f"surfacenet capture: removed {len(removed)} partial file(s) left by an interrupted run", err=True)
 
     files_bar = tqdm(total=len(entries), desc="photos", unit="photo", disable=not show_progress,
                      file=sys.stderr, position=0)

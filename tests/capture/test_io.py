@@ -8,7 +8,11 @@ the map conventions' formulas for encodings.
 from __future__ import annotations
 
 import os
+import re
 import struct
+import subprocess
+import sys
+import time
 import warnings
 import zlib
 
@@ -385,6 +389,90 @@ def test_temp_file_keeps_extension_and_hides(tmp_path, monkeypatch):
     sio.write_map(tmp_path / "x_normal.exr", "normal", random_map("normal"), fmt="exr")
     assert seen[0].startswith(".x_normal.exr.tmp-") and seen[0].endswith(".exr")
     assert os.listdir(tmp_path) == ["x_normal.exr"]
+
+
+# --- leftovers of killed runs ---------------------------------------------------------------------------
+
+TAGGED = re.compile(r"\.(?P<name>.+)\.(?P<kind>tmp|partial)-(?P<host>[0-9a-f]{8})-(?P<pid>[0-9]+)-(?P<rand>[0-9a-f]{8})"
+                    r"(?P<ext>\.[a-z]+)")
+
+
+def test_temp_path_names_the_writer(tmp_path):
+    target = tmp_path / "p_normal.exr"
+    first, second = sio.temp_path(target, "partial"), sio.temp_path(target, "partial")
+    assert first != second and os.path.dirname(first) == str(tmp_path)
+    match = TAGGED.fullmatch(os.path.basename(first))
+    assert match and match["name"] == "p_normal.exr" and match["kind"] == "partial" and match["ext"] == ".exr"
+    assert int(match["pid"]) == os.getpid()
+    assert TAGGED.fullmatch(os.path.basename(sio.temp_path(target)))["kind"] == "tmp"
+    with pytest.raises(ValueError, match="tmp, partial"):
+        sio.temp_path(target, "scratch")
+
+
+def _exited_child(reap: bool) -> subprocess.Popen:
+    """A child that has exited: reaped (its pid is gone), or not yet reaped (a zombie)."""
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    if reap:
+        child.wait()
+        return child
+    stat = f"/proc/{child.pid}/stat"
+    deadline = time.monotonic() + 30
+    while open(stat).read().rsplit(")", 1)[1].split()[0] != "Z":
+        assert time.monotonic() < deadline, "child did not exit"
+        time.sleep(0.01)
+    return child
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="needs Linux /proc to make a zombie")
+def test_remove_stale_partials_removes_only_leftovers_of_gone_writers(tmp_path):
+    host = TAGGED.fullmatch(os.path.basename(sio.temp_path(tmp_path / "x.png")))["host"]
+    other_host = "0badf00d" if host != "0badf00d" else "feedf00d"
+    hour = sio.STALE_PARTIAL_AGE_S
+    unreaped = _exited_child(reap=False)
+    dead, zombie, me = _exited_child(reap=True).pid, unreaped.pid, os.getpid()
+
+    def make(name, age=0.0, folder=False):
+        path = tmp_path / name
+        path.mkdir() if folder else path.write_bytes(b"\x89PNG half")
+        if age:
+            os.utime(path, (time.time() - age, time.time() - age))
+        return path
+
+    gone = [
+        make(f".p_diffuse.png.partial-{host}-{dead}-0123abcd.png"),  # writer exited
+        make(f".p_normal.exr.partial-{host}-{zombie}-0123abcd.exr"),  # SIGKILLed, not yet reaped
+        make(f"..p_rough.png.partial-{host}-{dead}-0123abcd.png.tmp-{host}-{dead}-4567cdef.png"),
+        make(f".eval.json.tmp-{host}-{dead}-0123abcd.json"),
+        make(f".p_diffuse.tif.partial-{other_host}-{me}-0123abcd.tif", age=hour + 60),  # another host, old
+        make(".p_diffuse.partial-0123abcd.png", age=hour + 60),  # an older version's name, old
+        make(".p_normal.exr.tmp-89abcdef.exr", age=hour + 60),
+    ]
+    kept = [
+        make(f".p_diffuse.png.partial-{host}-{me}-0123abcd.png", age=10 * hour),  # live writer, however old
+        make(f".p_normal.png.tmp-{host}-{me}-0123abcd.png"),
+        make(f".p_diffuse.png.partial-{other_host}-{dead}-0123abcd.png", age=hour - 60),  # another host, recent
+        make(".p_diffuse.partial-0123abcd.png.tmp-76543210.png", age=hour - 60),  # an older version's, recent
+        make(f"p_diffuse.png.partial-{host}-{dead}-0123abcd.png"),  # not hidden: not ours
+        make(f".p_diffuse.png.partial-{host}-{dead}-0123abcd.jpg"),  # not an extension we write
+        make(f".p_diffuse.png.partial-{host}-{dead}-0123abcg.png"),  # not hex
+        make(f".p_diffuse.png.partial-{host}-0-0123abcd.png", age=10 * hour),  # pid 0 (process group)
+        make(f".p_diffuse.png.backup-{host}-{dead}-0123abcd.png"),
+        make(".notes.txt", age=10 * hour),
+        make(f".dir.png.partial-{host}-{dead}-0123abcd.png", folder=True),  # a folder
+    ]
+    link = tmp_path / f".l.png.partial-{host}-{dead}-0123abcd.png"
+    link.symlink_to(kept[0])
+    kept.append(link)
+
+    try:
+        removed = sio.remove_stale_partials(tmp_path)
+    finally:
+        unreaped.wait()
+    assert removed == sorted(str(p) for p in gone)
+    assert sorted(os.listdir(tmp_path)) == sorted(p.name for p in kept)
+    assert sio.remove_stale_partials(tmp_path) == []
+    with pytest.raises(OSError):
+        sio.remove_stale_partials(tmp_path / "missing")
 
 
 def test_unwritable_targets(tmp_path):
