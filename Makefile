@@ -9,7 +9,7 @@ STAMP  := $(VENV)/.installed
 DATA   ?= ../shared/data
 MODEL  ?= models/surfacenet-compact.onnx
 
-.PHONY: install demo test test-fast bench bench-train lint fidelity eval synth clean
+.PHONY: install demo test test-fast wheel bench bench-train lint fidelity eval synth clean
 
 install: $(STAMP)
 
@@ -31,8 +31,12 @@ test: install
 test-fast: install
 	$(BIN)/pytest -n 2 -q -m "not slow"
 
+# A wheel that carries the default model (setup.py copies models/*.onnx and *.md into the package).
+wheel: install
+	$(PY) -m pip wheel --no-deps --no-build-isolation -w dist .
+
 lint: install
-	$(BIN)/ruff check surfacenet_cli tests benchmarks scripts
+	$(BIN)/ruff check surfacenet_cli tests benchmarks scripts setup.py
 
 bench: install
 	$(PY) benchmarks/bench_capture.py --model $(MODEL)
@@ -48,4 +52,4 @@ eval: install
 	$(BIN)/surfacenet eval --model $(MODEL) --split configs/split.json --data $(DATA) --lighting both --bars --json-out eval.json
 
 clean:
-	rm -rf $(VENV) demo_out .pytest_cache
+	rm -rf $(VENV) demo_out .pytest_cache build dist *.egg-info

@@ -36,7 +36,16 @@ def _sha256(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
+def _clean_env(**extra: str) -> dict[str, str]:
+    # PYTHONPATH would put the checkout (and an egg-info an in-tree build left there, which pip
+    # takes for an installed surfacenet) in front of the venv.
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "SURFACENET_MODEL")}
+    env.update(extra)
+    return env
+
+
 def _run(args: list[str], **kwargs) -> subprocess.CompletedProcess:
+    kwargs.setdefault("env", _clean_env())
     proc = subprocess.run(args, capture_output=True, text=True, timeout=300, **kwargs)
     assert proc.returncode == 0, f"{' '.join(map(str, args))}\n{proc.stdout}\n{proc.stderr}"
     return proc
@@ -49,11 +58,6 @@ class Installed:
         self.wheel, self.venv, self.elsewhere = wheel, venv, elsewhere
         self.python = venv / "bin" / "python"
         self.surfacenet = venv / "bin" / "surfacenet"
-
-    def env(self, **extra: str) -> dict[str, str]:
-        env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "SURFACENET_MODEL")}
-        env.update(extra)
-        return env
 
 
 @pytest.fixture(scope="module")
@@ -80,7 +84,7 @@ def installed(tmp_path_factory) -> Installed:
           "--quiet", str(wheel)])
     venv_site = Path(_run([str(python), "-c", "import sysconfig; print(sysconfig.get_path('purelib'))"])
                      .stdout.strip())
-    deps = [p for p in site.getsitepackages() if Path(p).is_dir()]
+    deps = [p for p in [*site.getsitepackages(), site.getusersitepackages()] if Path(p).is_dir()]
     (venv_site / "zz_test_dependencies.pth").write_text("".join(f"{p}\n" for p in deps))
 
     elsewhere = base / "elsewhere"
@@ -108,7 +112,7 @@ def test_installed_default_model_resolves_and_loads(installed):
         "print(json.dumps({'package': surfacenet_cli.__file__, 'path': str(path), 'source': source,\n"
         "                  'sha256': g.sha256, 'name': g.name}))\n"
     )
-    doc = json.loads(_run([str(installed.python), "-c", probe], cwd=installed.elsewhere, env=installed.env()).stdout)
+    doc = json.loads(_run([str(installed.python), "-c", probe], cwd=installed.elsewhere, env=_clean_env()).stdout)
     venv = str(installed.venv.resolve())
     assert doc["package"].startswith(venv)
     assert doc["path"].startswith(venv) and doc["path"].endswith("surfacenet_cli/models/surfacenet-compact.onnx")
@@ -125,7 +129,7 @@ def test_installed_capture_works_from_another_folder_without_torch(installed, tm
     (site_dir / "sitecustomize.py").write_text(TORCH_BLOCKER)
     report = tmp_path / "report.json"
     proc = subprocess.run([str(installed.surfacenet), "capture", "photo.png", "--json", "--threads", "1"],
-                          cwd=work, env=installed.env(PYTHONPATH=str(site_dir), NO_TORCH_REPORT=str(report)),
+                          cwd=work, env=_clean_env(PYTHONPATH=str(site_dir), NO_TORCH_REPORT=str(report)),
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert json.loads(proc.stdout)["status"] == "ok"
@@ -144,5 +148,5 @@ def test_model_flag_and_env_var_override_the_installed_model(installed, model, t
     for args, extra in ((["--model", str(model)], {}), ([], {"SURFACENET_MODEL": str(model)})):
         out = tmp_path / f"out{len(args)}"
         _run([str(installed.surfacenet), "capture", str(photo), "-o", str(out), "--quiet", *args],
-             cwd=installed.elsewhere, env=installed.env(**extra))
+             cwd=installed.elsewhere, env=_clean_env(**extra))
         assert read_metadata(out / "p_normal.png")["surfacenet:model_sha256"] == local
