@@ -57,7 +57,7 @@ def _one_line(source: str, message: str) -> str:
 @click.option("--format", "fmt", type=click.Choice(tuple(FORMATS)), default="png", show_default=True,
               help="png: 8-bit, png16: 16-bit PNG, tiff: 16-bit TIFF, exr: half float, exr32: float.")
 @click.option("--model", "model", type=click.Path(dir_okay=True, path_type=Path),
-              help="ONNX generator. Default: $SURFACENET_MODEL, else models/surfacenet-compact.onnx.")
+              help="ONNX generator. Default: $SURFACENET_MODEL, else the shipped surfacenet-compact.onnx.")
 @click.option("--tile", type=click.IntRange(min=8), default=None,
               help="Tile side in pixels (default: the model's advice).")
 @click.option("--overlap", type=click.IntRange(min=0), default=None,
@@ -95,6 +95,7 @@ def capture(paths, output_dir, recursive, maps, fmt, model, tile, overlap, batch
         capture_image,
         collect_inputs,
         find_conflicts,
+        remove_interrupted_writes,
         shard_entries,
         tile_settings,
     )
@@ -148,6 +149,11 @@ def capture(paths, output_dir, recursive, maps, fmt, model, tile, overlap, batch
             output_dir.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             fail_all(f"{output_dir}: cannot create the output folder: {exc.strerror or exc}")
+    # Before --skip-existing looks at anything: a killed run's partial files go even when every
+    # photo is then skipped.
+    removed = remove_interrupted_writes(entries, options)
+    if removed and not quiet:
+        click.echo(f"surfacenet capture: removed {len(removed)} partial file(s) left by an interrupted run", err=True)
 
     files_bar = tqdm(total=len(entries), desc="photos", unit="photo", disable=not show_progress,
                      file=sys.stderr, position=0)
