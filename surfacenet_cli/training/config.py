@@ -14,7 +14,12 @@ key                        meaning
 ``steps``                  total optimisation steps (the schedule's length)
 ``batch_size``             synthetic samples per step *per process* (paper: 6)
 ``real_batch_size``        unlabeled real photos per step per process (0 = same as batch_size)
-``crop_size``              square training crop in pixels, multiple of 8 (paper: 256)
+``crop_size``              square training crop in pixels, multiple of 8 (paper: 256); with a
+                           ``crop_schedule``, the largest side it may draw
+``crop_schedule``          crop-size curriculum, ``[{until, sizes, weights}, ...]`` over the
+                           run's fraction (:mod:`.curriculum`); ``[]`` = always ``crop_size``
+``channels_last``          keep the networks and their inputs in channels-last memory order
+                           (oneDNN's preferred layout on CPU: ~1.4x faster generator steps here)
 ``device``                 ``cpu``, ``cuda``, ``cuda:N`` or ``auto``
 ``precision``              ``bf16`` (autocast) or ``fp32``
 ``num_threads``            torch intra-op threads, 0 = torch's default
@@ -33,6 +38,10 @@ key                        meaning
 ``loss.adversarial``       adversarial term on/off (off: L_sup only, no discriminator)
 ``loss.real_stream``       adversarial term also on outputs for unlabeled real photos
 ``loss.adversarial_start`` step from which the adversarial term is used (L_sup warm start)
+``loss.adversarial_every`` cadence k of the adversarial part: the discriminator update, the
+                           real-photo stream and the adversarial term run on every k-th step
+                           (from ``adversarial_start``), the term weighted α·k there so that its
+                           mean weight per step stays α (1 = every step, the paper)
 ``optimizer.*``            Adam: ``lr`` (paper 4e-5), ``d_lr`` (null = lr), ``betas``,
                            ``weight_decay``, ``grad_clip`` (0 = off)
 ``ema_decay``              exponential moving average of the generator weights, updated after
@@ -80,6 +89,7 @@ from typing import Any
 
 from ..conventions import MAP_NAMES
 from ..errors import InputError
+from .curriculum import parse_crop_schedule
 
 __all__ = [
     "DEFAULTS",
@@ -102,6 +112,8 @@ DEFAULTS: dict[str, Any] = {
     "batch_size": 6,
     "real_batch_size": 0,
     "crop_size": 256,
+    "crop_schedule": [],
+    "channels_last": False,
     "device": "auto",
     "precision": "bf16",
     "num_threads": 0,
@@ -119,6 +131,7 @@ DEFAULTS: dict[str, Any] = {
         "adversarial": True,
         "real_stream": True,
         "adversarial_start": 0,
+        "adversarial_every": 1,
     },
     "optimizer": {"lr": 4e-5, "d_lr": None, "betas": [0.9, 0.999], "weight_decay": 0.0, "grad_clip": 0.0},
     "ema_decay": 0.0,
@@ -157,7 +170,16 @@ _TINY_GENERATOR = {
     "aspp_channels": 16, "aspp_rates": [2, 4, 6], "decoder_channels": [16, 8, 8],
 }
 
-#: Named presets: overrides of :data:`DEFAULTS` (``configs/<name>.json`` hold them fully resolved).
+#: The compact-cpu crop curriculum (:mod:`.curriculum`): 70 % of the steps at 96-128 px (mean
+#: ~118 px), 25 % at 128-192, the last 5 % at 192-256; mean crop over the run ~138 px.
+_CPU_CROP_SCHEDULE = [
+    {"until": 0.7, "sizes": [96, 128], "weights": [1, 2]},
+    {"until": 0.95, "sizes": [128, 192], "weights": [1, 1]},
+    {"until": 1.0, "sizes": [192, 256], "weights": [1, 1]},
+]
+
+#: Named presets: overrides of :data:`DEFAULTS`, or of the preset named by ``_base``
+#: (``configs/<name>.json`` hold them fully resolved).
 PRESETS: dict[str, dict[str, Any]] = {
     # The paper: ResNet-101 generator, batch 6, 256² crops, Adam 4e-5, alpha 0.2, log GAN.
     "paper": {"name": "paper", "generator": {"name": "paper"}},
@@ -167,13 +189,17 @@ PRESETS: dict[str, dict[str, Any]] = {
         "generator": {"name": "resnet50"},
         "loss": {"gan": "lsgan", "alpha": 0.015, "real_stream": False},
     },
-    # The compact default trained on 2 CPU cores: short warm-up, cosine decay, 192² crops, higher lr
-    # (Adam at 4e-5 needs the paper's 250 k steps; a few thousand steps need a larger step size).
+    # The compact default trained on 2 CPU cores (measured by `make bench-train`, docs/training.md):
+    # a crop-size curriculum (most steps at 96-128 px, larger sides late), the adversarial part every
+    # 4th step, channels-last networks, warm-up then cosine decay over the campaign's 70 k steps
+    # (420 k samples); higher lr than the paper's 4e-5, which needs its 250 k steps.
     "compact-cpu": {
         "name": "compact-cpu",
-        "steps": 6000,
+        "steps": 70_000,
         "batch_size": 6,
-        "crop_size": 192,
+        "crop_size": 256,
+        "crop_schedule": _CPU_CROP_SCHEDULE,
+        "channels_last": True,
         "device": "cpu",
         # One torch thread plus one loader process (which also renders) on two cores: the next
         # batch is made while the step runs, and nothing spins when other jobs share the cores
@@ -188,11 +214,12 @@ PRESETS: dict[str, dict[str, Any]] = {
         # Cheap next to a step; a continued 0.2.1 run only looked right as a mean of checkpoints.
         "ema_decay": 0.999,
         "schedule": {"type": "cosine", "warmup_steps": 200, "min_lr_ratio": 0.05},
-        # The shipped model's recipe (models/surfacenet-compact.md, docs/training-log.md): alpha 0.2 let the discriminator
+        # The shipped model's recipe (models/surfacenet-compact.md): alpha 0.2 let the discriminator
         # win within a few hundred steps; normals weigh 4 and a rendering loss is added, because
-        # per-map L1 alone kept them flat for thousands of steps.
-        "loss": {"adversarial_start": 500, "alpha": 0.015, "map_weights": {"normal": 4.0},
-                 "rendering_weight": 1.0},
+        # per-map L1 alone kept them flat for thousands of steps. The discriminator, the real-photo
+        # stream and the adversarial term run every 4th step at 4x alpha (the same mean weight).
+        "loss": {"adversarial_start": 500, "adversarial_every": 4, "alpha": 0.015,
+                 "map_weights": {"normal": 4.0}, "rendering_weight": 1.0},
         "data": {
             "sources": [
                 {"type": "procedural", "weight": 1.0, "pool_size": 48, "resolution": 256, "refresh_every": 2},
@@ -202,8 +229,20 @@ PRESETS: dict[str, dict[str, Any]] = {
             "scenes": {"natural_fraction": 0.3},
             "num_workers": 1,
         },
-        "validation": {"every": 500},
-        "checkpoint": {"every": 100},
+        "validation": {"every": 1000},
+        "checkpoint": {"every": 200},
+    },
+    # The same recipe on one CUDA GPU (rendering on the device, maps and crops made by 12 loader
+    # processes): its checkpoints continue on the CPU with `surfacenet train --resume CKPT --device
+    # cpu --threads 1 --set data.num_workers=1` (docs/training.md).
+    "compact-gpu": {
+        "_base": "compact-cpu",
+        "name": "compact-gpu",
+        "device": "cuda",
+        "num_threads": 0,
+        "data": {"num_workers": 12},
+        "validation": {"every": 2000},
+        "checkpoint": {"every": 1000},
     },
     # Seconds-long runs for tests and smoke checks: procedural data only, tiny generator, 64² crops.
     "tiny-test": {
@@ -304,6 +343,10 @@ def validate(config: Mapping[str, Any]) -> dict[str, Any]:
             raise InputError(f"config {key} must be a positive integer; got {config[key]!r}")
     if config["crop_size"] % 8:
         raise InputError(f"config crop_size must be a multiple of 8; got {config['crop_size']}")
+    parse_crop_schedule(config["crop_schedule"], int(config["crop_size"]))
+    every = config["loss"]["adversarial_every"]
+    if not isinstance(every, int) or isinstance(every, bool) or every < 1:
+        raise InputError(f"config loss.adversarial_every must be a positive integer; got {every!r}")
     if config["optimizer"]["lr"] <= 0:
         raise InputError(f"config optimizer.lr must be > 0; got {config['optimizer']['lr']}")
     decay = config["ema_decay"]
@@ -356,7 +399,14 @@ def preset(name: str) -> dict[str, Any]:
     """The fully resolved preset ``name``; raises :class:`InputError` listing the presets."""
     if name not in PRESETS:
         raise InputError(f"unknown preset {name!r}; valid presets: {', '.join(sorted(PRESETS))}")
-    return validate(merge(DEFAULTS, PRESETS[name]))
+    return validate(_resolve_preset(name))
+
+
+def _resolve_preset(name: str) -> dict[str, Any]:
+    """DEFAULTS <- the preset's ``_base`` preset (resolved the same way) <- the preset."""
+    spec = dict(PRESETS[name])
+    base = spec.pop("_base", None)
+    return merge(DEFAULTS if base is None else _resolve_preset(base), spec)
 
 
 def load_config(

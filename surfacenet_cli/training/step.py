@@ -169,9 +169,11 @@ class GanStep:
                 generator.load_state_dict(inference_weights(init))
             except RuntimeError as exc:
                 raise ModelError(f"{init_from}: generator weights do not fit config generator ({exc})") from None
-        generator.to(device)
+        # Channels-last is oneDNN's native layout: no reorder around every convolution on CPU.
+        self.memory_format = torch.channels_last if config.get("channels_last") else torch.contiguous_format
+        generator.to(device, memory_format=self.memory_format)
         if discriminator is not None:
-            discriminator.to(device)
+            discriminator.to(device, memory_format=self.memory_format)
 
         opt = config["optimizer"]
         betas = tuple(float(b) for b in opt["betas"])
@@ -229,9 +231,16 @@ class GanStep:
 
     # -------------------------------------------------------------------- parts of the step
 
+    @property
+    def adversarial_every(self) -> int:
+        """The cadence ``k`` of the adversarial part (``loss.adversarial_every``)."""
+        return int(self.loss.get("adversarial_every", 1))
+
     def adversarial_active(self, step: int) -> bool:
-        """Whether step ``step`` (0-based) has the adversarial term (past ``loss.adversarial_start``)."""
-        return self.adversarial and step >= int(self.loss["adversarial_start"])
+        """Whether step ``step`` (0-based) has the adversarial part: past ``loss.adversarial_start``
+        and on its cadence (every ``loss.adversarial_every``-th step from the start)."""
+        start = int(self.loss["adversarial_start"])
+        return self.adversarial and step >= start and (step - start) % self.adversarial_every == 0
 
     def forward(self, batch: Batch, *, step: int, adversarial: bool | None = None) -> dict[str, torch.Tensor | None]:
         """Generator outputs for one batch: ``pred`` (synthetic inputs), ``pred_real`` (real photos,
@@ -247,6 +256,7 @@ class GanStep:
         x_syn = batch.image * 2.0 - 1.0
         x_real = batch.real * 2.0 - 1.0 if (adversarial and batch.real is not None) else None
         inputs = x_syn if x_real is None else torch.cat([x_syn, x_real])
+        inputs = inputs.contiguous(memory_format=self.memory_format)
         with precision_ctx(self.device, self.precision):
             out = self.generator(inputs).float()
         return {"pred": out[:b], "pred_real": out[b:] if x_real is not None else None, "x_syn": x_syn,
@@ -350,9 +360,10 @@ class GanStep:
         else:
             l_sup, terms = self.supervised_terms(batch, fwd, step=step, clock=clock)
         streams = [terms[k] for k in ("adv_syn", "adv_real") if k in terms]
-        # L = L_sup + α · mean over streams (a stream's term is ℓ(D(G(x)), real)).
+        # L = L_sup + α·k · mean over streams (a stream's term is ℓ(D(G(x)), real)) on the steps
+        # of a cadence k (loss.adversarial_every): the term's mean weight per step stays α.
         adv = torch.stack(streams).mean() if streams else l_sup.new_zeros(())
-        total = l_sup + float(self.loss["alpha"]) * adv
+        total = l_sup + float(self.loss["alpha"]) * self.adversarial_every * adv
         self._check_finite("L", total, step)
         total.backward()
         clock.lap("backward_g")

@@ -179,6 +179,13 @@ class Batch:
     names: list[str] = field(default_factory=list)
 
 
+def _window(image: torch.Tensor, side: int, g: torch.Generator) -> torch.Tensor:
+    """A random ``side``² window of a ``(C, H, W)`` image."""
+    h, w = image.shape[-2:]
+    top, left = randint_below(g, h - side + 1), randint_below(g, w - side + 1)
+    return image[..., top:top + side, left:left + side]
+
+
 class DataStream:
     """The training data: a weighted mix of labeled sources and a stream of real photos.
 
@@ -196,8 +203,12 @@ class DataStream:
         data = config["data"]
         root = Path(data["root"]).expanduser()
         split = load_split(config)
+        from .curriculum import parse_crop_schedule
+
         crop = int(config["crop_size"])
         self.crop = crop
+        self.total_steps = int(config["steps"])
+        self.crop_phases = parse_crop_schedule(config.get("crop_schedule") or [], crop)
         self.sources: list[MaterialBank | ProceduralPool] = []
         weights = []
         for spec in data["sources"]:
@@ -248,35 +259,45 @@ class DataStream:
         for source in self.sources:
             if isinstance(source, ProceduralPool):
                 source.advance(step)
+        crop = self.crop_at(step)
         g = step_generator(self.seed, step, self.rank, "data")
         picks = torch.multinomial(self.weights, batch_size, replacement=True, generator=g).tolist()
         samples, names = [], []
         for i in picks:
-            maps, name = self._sample(i, g)
+            maps, name = self._sample(i, g, crop)
             samples.append(maps)
             names.append(name)
         if self.swap_normals > 0 or self.flat_normals > 0:
-            samples, names = self._remix_normals(samples, names, step)
+            samples, names = self._remix_normals(samples, names, step, crop)
         real = None
         if self.photos is not None and real_batch_size > 0:
             rg = step_generator(self.seed, step, self.rank, "real")
             real = torch.stack([self.photos[int(torch.randint(BIG_INDEX, (), generator=rg))]["image"]
                                 for _ in range(real_batch_size)])
+            if crop < real.shape[-1]:
+                # Photo crops come at the largest side; a random window of each gives this step's.
+                real = torch.stack([_window(photo, crop, rg) for photo in real])
         return {"step": step, "svbrdf": torch.stack(samples), "real": real, "names": names}
 
-    def _sample(self, source_index: int, g: torch.Generator) -> tuple[torch.Tensor, str]:
-        """One augmented ``(10, c, c)`` crop of a material drawn uniformly from a source, and its name."""
+    def crop_at(self, step: int) -> int:
+        """The crop side of step ``step`` (:func:`.curriculum.crop_at`; ``crop_size`` without one)."""
+        from .curriculum import crop_at
+
+        return crop_at(self.crop_phases, step, self.total_steps, seed=self.seed, default=self.crop)
+
+    def _sample(self, source_index: int, g: torch.Generator, crop: int) -> tuple[torch.Tensor, str]:
+        """One augmented ``(10, crop, crop)`` crop of a material drawn uniformly from a source, and its name."""
         from .datasets import augment
 
         source = self.sources[source_index]
         k = randint_below(g, len(source))
-        maps, _ = augment(source.maps(k).float(), crop_size=self.crop, generator=g,
+        maps, _ = augment(source.maps(k).float(), crop_size=crop, generator=g,
                           scale_range=self.scale_range, flips=self.flips, rotations=self.rotations,
                           albedo_gain=self.albedo_gain, albedo_saturation=self.albedo_saturation)
         return maps, source.names[k]
 
     def _remix_normals(self, samples: list[torch.Tensor], names: list[str],
-                       step: int) -> tuple[list[torch.Tensor], list[str]]:
+                       step: int, crop: int) -> tuple[list[torch.Tensor], list[str]]:
         """Flatten (``flat_normals``) or swap for another material's (``swap_normals``) the normals
         of a random share of the samples (:func:`datasets.with_normals`). Draws come from their own
         stream, so turning this on leaves every other draw of the step unchanged."""
@@ -290,7 +311,7 @@ class DataStream:
                 maps, name = with_normals(maps, None), f"{name}+flat"
             elif u < self.flat_normals + self.swap_normals:
                 i = int(torch.multinomial(self.weights, 1, generator=g))
-                donor, donor_name = self._sample(i, g)
+                donor, donor_name = self._sample(i, g, crop)
                 maps = with_normals(maps, donor[CHANNEL_SLICES["normal"]])
                 name = f"{name}+normals:{donor_name}"
             out_samples.append(maps)

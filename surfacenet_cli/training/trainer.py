@@ -262,7 +262,8 @@ class Trainer:
                     checkpoint = str(last_path)
                 if main and (self.step % log_every == 0 or validation is not None or self.step == end):
                     record = {"step": self.step, "lr": lr, "seconds": round(seconds, 4),
-                              "data_seconds": round(data_seconds, 4), **losses}
+                              "data_seconds": round(data_seconds, 4), "crop": int(batch.image.shape[-1]),
+                              "batch": int(batch.image.shape[0]), **losses}
                     if validation is not None:
                         record["validation"] = validation
                     _append_jsonl(self.run_dir / "metrics.jsonl", record)
