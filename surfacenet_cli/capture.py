@@ -27,6 +27,14 @@ Outputs (:func:`output_paths`)
     overwrite another photo of the batch, are reported as failed instead of overwriting each
     other (:func:`find_conflicts`; the first one in sorted order wins).
 
+Maps and workflows (:func:`select_maps`)
+    The model estimates diffuse, normal, roughness and specular; basecolor, metallic and orm are
+    converted from diffuse and specular (:mod:`surfacenet_cli.pbr`) and height is integrated
+    from the normals (:mod:`surfacenet_cli.height`), see :func:`derive_maps`. A workflow names a
+    set of maps (``conventions.WORKFLOWS``); the maps written are the union of ``--workflow``'s
+    and ``--maps``'s, ``--maps`` alone means exactly those, and neither means the default
+    workflow (``spec-rough``, the four model maps).
+
 No partial outputs
     All maps of a photo are computed before anything is written, written to hidden temporary
     files in the target folder, and only renamed onto their final names when every map has
@@ -49,9 +57,24 @@ from typing import Any, TextIO
 import numpy as np
 
 from . import __version__
-from .conventions import DEFAULT_NORMAL_CONVENTION, MAP_NAMES, MAPS, output_filename
+from .conventions import (
+    DEFAULT_NORMAL_CONVENTION,
+    DEFAULT_WORKFLOW,
+    DERIVED_FROM,
+    HEIGHT_OFFSET_KEY,
+    HEIGHT_SCALE_KEY,
+    MAP_NAMES,
+    MAPS,
+    ORM_CHANNELS,
+    OUTPUT_MAP_NAMES,
+    OUTPUT_MAPS,
+    WORKFLOWS,
+    output_filename,
+)
 from .errors import ImageWriteError, InputError, ModelError
+from .height import height_from_normals, normalise_height
 from .io import get_format, is_readable_image, read_image, write_map
+from .pbr import ORM_OCCLUSION, diffuse_specular_to_metal_rough, pack_orm
 from .session import Generator, finish_maps, output_affine
 from .symmetry import FLIP_COUNTS, flip_averaged
 from .tiling import TileGrid, plan_tiles, tiled_inference
@@ -61,6 +84,9 @@ __all__ = [
     "CaptureOptions",
     "CaptureRecord",
     "parse_maps",
+    "select_maps",
+    "model_maps_for",
+    "derive_maps",
     "parse_shard",
     "collect_inputs",
     "shard_entries",
@@ -92,7 +118,8 @@ class CaptureOptions:
     """Settings of one capture run (the command's options).
 
     Attributes:
-        maps: maps to write, any subset of ``conventions.MAP_NAMES``.
+        maps: maps to write, any subset of ``conventions.OUTPUT_MAP_NAMES`` (see
+            :func:`select_maps`).
         fmt: an :data:`surfacenet_cli.io.FORMATS` key.
         output_dir: folder for all outputs; ``None``: beside each photo.
         tile, overlap: tiling; ``None``: the model's advice (see :func:`tile_settings`).
@@ -155,14 +182,112 @@ class CaptureRecord:
 
 
 def parse_maps(text: str) -> tuple[str, ...]:
-    """``"normal,diffuse"`` -> maps in canonical order; raises ``ValueError`` listing valid names."""
+    """``"normal,diffuse"`` -> maps in canonical order (``conventions.OUTPUT_MAP_NAMES``).
+
+    Raises:
+        ValueError: no name, or an unknown one; the message lists the valid names.
+    """
     names = [n.strip() for n in text.split(",") if n.strip()]
+    valid = ", ".join(OUTPUT_MAP_NAMES)
     if not names:
-        raise ValueError(f"no map given; valid maps: {', '.join(MAP_NAMES)}")
-    unknown = [n for n in names if n not in MAPS]
+        raise ValueError(f"no map given; valid maps: {valid}")
+    unknown = [n for n in names if n not in OUTPUT_MAPS]
     if unknown:
-        raise ValueError(f"unknown map {unknown[0]!r}; valid maps: {', '.join(MAP_NAMES)}")
-    return tuple(n for n in MAP_NAMES if n in names)
+        raise ValueError(f"unknown map {unknown[0]!r}; valid maps: {valid}")
+    return tuple(n for n in OUTPUT_MAP_NAMES if n in names)
+
+
+def select_maps(maps: str | Sequence[str] | None = None, workflow: str | None = None) -> tuple[str, ...]:
+    """The maps to write from ``--maps`` and ``--workflow``, in canonical order.
+
+    The rule: both given -> the union (``--workflow metal-rough --maps height`` adds the height
+    to the workflow's maps); only ``maps`` -> exactly those; only ``workflow`` -> its maps;
+    neither -> the :data:`~surfacenet_cli.conventions.DEFAULT_WORKFLOW`'s.
+
+    Args:
+        maps: comma-separated names (as ``--maps`` takes them) or a sequence of names.
+        workflow: a ``conventions.WORKFLOWS`` key.
+
+    Raises:
+        ValueError: an unknown map or workflow; the message lists the valid names.
+    """
+    chosen: set[str] = set()
+    if workflow is not None:
+        if workflow not in WORKFLOWS:
+            raise ValueError(f"unknown workflow {workflow!r}; valid workflows: {', '.join(WORKFLOWS)}")
+        chosen.update(WORKFLOWS[workflow])
+    if maps is not None:
+        chosen.update(parse_maps(maps if isinstance(maps, str) else ",".join(maps)))
+    if not chosen:
+        chosen.update(WORKFLOWS[DEFAULT_WORKFLOW])
+    return tuple(n for n in OUTPUT_MAP_NAMES if n in chosen)
+
+
+def model_maps_for(maps: Iterable[str]) -> tuple[str, ...]:
+    """The model maps needed to produce ``maps`` (derived maps pull in their sources), canonical order."""
+    needed: set[str] = set()
+    for name in maps:
+        needed.update(DERIVED_FROM.get(name, (name,)))
+    return tuple(n for n in MAP_NAMES if n in needed)
+
+
+# Rows converted at a time by derive_maps: the conversion's float temporaries stay band-sized.
+_DERIVE_BAND_ROWS = 256
+
+
+def derive_maps(model_maps: Mapping[str, np.ndarray], maps: Sequence[str], *, seamless: bool = False
+                ) -> tuple[dict[str, np.ndarray], dict[str, dict[str, Any]]]:
+    """The requested ``maps`` from the model's maps, with the metadata each derived file carries.
+
+    Args:
+        model_maps: ``{name: (H, W, C) float32}`` in the conventions, holding at least
+            :func:`model_maps_for` ``(maps)``.
+        maps: the maps wanted (any of ``conventions.OUTPUT_MAP_NAMES``).
+        seamless: integrate the height periodically (the map tiles) instead of mirror-extended.
+
+    Returns:
+        ``({map: (H, W, C) float32}, {map: extra metadata})`` in canonical order. Model maps are
+        passed through (the same arrays); basecolor/metallic come from
+        :func:`~surfacenet_cli.pbr.diffuse_specular_to_metal_rough`, orm from
+        :func:`~surfacenet_cli.pbr.pack_orm` (occlusion 1), height from
+        :func:`~surfacenet_cli.height.height_from_normals` normalised to [0, 1], its
+        metadata holding ``height_scale`` and ``height_offset`` (``z = value * scale + offset``,
+        pixel pitches).
+
+    Raises:
+        KeyError: a needed model map is missing from ``model_maps``.
+    """
+    wanted = [n for n in OUTPUT_MAP_NAMES if n in maps]
+    out: dict[str, np.ndarray] = {}
+    extra: dict[str, dict[str, Any]] = {}
+    base = metal = None
+    if {"basecolor", "metallic", "orm"} & set(wanted):
+        diffuse, specular = model_maps["diffuse"], model_maps["specular"]
+        height, width = diffuse.shape[:2]
+        base = np.empty((height, width, 3), np.float32) if "basecolor" in wanted else None
+        metal = np.empty((height, width, 1), np.float32)
+        for top in range(0, height, _DERIVE_BAND_ROWS):
+            band = slice(top, top + _DERIVE_BAND_ROWS)
+            b, m = diffuse_specular_to_metal_rough(diffuse[band], specular[band])
+            metal[band] = m
+            if base is not None:
+                base[band] = b
+    for name in wanted:
+        if name in MAPS:
+            out[name] = model_maps[name]
+        elif name == "basecolor":
+            out[name] = base
+        elif name == "metallic":
+            out[name] = metal
+        elif name == "orm":
+            out[name] = pack_orm(model_maps["roughness"], metal)
+            extra[name] = {"orm_channels": ",".join(ORM_CHANNELS), "occlusion": f"{ORM_OCCLUSION:g} (not estimated)"}
+        elif name == "height":
+            value, scale, offset = normalise_height(height_from_normals(model_maps["normal"], seamless=seamless))
+            out[name] = value[..., None]
+            extra[name] = {HEIGHT_SCALE_KEY: scale, HEIGHT_OFFSET_KEY: offset, "height_unit": "pixel pitch",
+                           "height_method": "frankot-chellappa " + ("periodic" if seamless else "mirrored")}
+    return out, extra
 
 
 def parse_shard(text: str) -> tuple[int, int]:
@@ -182,7 +307,7 @@ def parse_shard(text: str) -> tuple[int, int]:
 def _is_own_output(path: Path, siblings: set[str]) -> bool:
     """Whether ``path`` is ``X_{map}.ext`` with a readable photo ``X.*`` in the same folder."""
     stem = path.stem
-    for name in MAP_NAMES:
+    for name in OUTPUT_MAP_NAMES:
         suffix = f"_{name}"
         if stem.endswith(suffix) and stem[: -len(suffix)] in siblings:
             return True
@@ -322,8 +447,11 @@ def _check_writable(folder: Path, source: str) -> None:
 
 
 def _write_all(maps: Mapping[str, np.ndarray], targets: Mapping[str, Path], options: CaptureOptions,
-               metadata: Mapping[str, Any]) -> None:
-    """Write every map to a hidden temporary file, then rename them all; on failure remove the temps."""
+               metadata: Mapping[str, Any], map_metadata: Mapping[str, Mapping[str, Any]] | None = None) -> None:
+    """Write every map to a hidden temporary file, then rename them all; on failure remove the temps.
+
+    ``map_metadata``: extra attributes of single maps (the height's scale), over ``metadata``.
+    """
     for target in targets.values():
         # Checked before anything is written: a rename onto a folder would fail half-way.
         if target.is_dir():
@@ -339,7 +467,7 @@ def _write_all(maps: Mapping[str, np.ndarray], targets: Mapping[str, Path], opti
                 # map at a time, so only one map-sized copy exists at once.
                 values = np.ascontiguousarray(maps[name])
                 write_map(temp, name, values, fmt=options.fmt, normal_convention=options.normal_convention,
-                          metadata=metadata)
+                          metadata={**metadata, **(map_metadata or {}).get(name, {})})
                 del values
             except ImageWriteError as exc:
                 # Name the file the user asked for, not our temporary one.
@@ -372,7 +500,8 @@ def estimate_maps(
         generator: a loaded generator.
         image: ``(H, W, 3)`` float32 linear sRGB (as ``io.read_image`` returns it). It is
             overwritten (preprocessed in place) to save a photo-sized copy.
-        maps: the maps to estimate (others are not accumulated).
+        maps: the model maps to estimate, of ``conventions.MAP_NAMES`` (others are not
+            accumulated); :func:`model_maps_for` gives those a set of output maps needs.
         tile, overlap: see :func:`tile_settings`.
         batch: tiles per onnxruntime call.
         seamless: wrap-around padding (tileable maps).
@@ -387,9 +516,14 @@ def estimate_maps(
     Raises:
         ModelError: onnxruntime failed on a tile.
         InputError: invalid tile settings or flip count.
+        ValueError: a map that is not a model map (a derived one).
     """
     if flips not in FLIP_COUNTS:
         raise InputError(f"flips must be one of {', '.join(map(str, FLIP_COUNTS))}; got {flips}")
+    not_estimated = [name for name in maps if name not in MAPS]
+    if not_estimated:
+        raise ValueError(f"estimate_maps estimates {', '.join(MAP_NAMES)}, not {', '.join(not_estimated)}; "
+                         "derive the others with derive_maps")
     height, width = image.shape[:2]
     size, lap = tile_settings(generator, tile, overlap)
     grid = plan_tiles(height, width, tile=size, overlap=lap, multiple_of=generator.contract.input.multiple_of,
@@ -427,7 +561,7 @@ def capture_image(
     *,
     on_tile: Callable[[int, int], None] | None = None,
 ) -> CaptureRecord:
-    """Capture one photo: read, tile through the model, blend, write its maps.
+    """Capture one photo: read, tile through the model, blend, derive, write its maps.
 
     Args:
         entry: from :func:`collect_inputs` (an entry with ``error`` raises it as InputError).
@@ -454,12 +588,14 @@ def capture_image(
     image = read_image(entry.path, max_pixels=options.max_pixels)
     height, width = image.shape[:2]
     try:
-        maps, grid = estimate_maps(generator, image, maps=options.maps, tile=options.tile, overlap=options.overlap,
-                                   batch=options.batch, seamless=options.seamless, flips=options.flips,
-                                   on_tile=on_tile)
+        model_maps, grid = estimate_maps(generator, image, maps=model_maps_for(options.maps), tile=options.tile,
+                                         overlap=options.overlap, batch=options.batch, seamless=options.seamless,
+                                         flips=options.flips, on_tile=on_tile)
     except ModelError as exc:
         raise ModelError(f"{exc} (on {entry.source})") from None
     del image
+    maps, map_metadata = derive_maps(model_maps, options.maps, seamless=options.seamless)
+    del model_maps
     metadata = {
         "model": generator.name,
         "model_version": generator.contract.version,
@@ -471,7 +607,7 @@ def capture_image(
         "flips": options.flips,
         "surfacenet_version": __version__,
     }
-    _write_all(maps, targets, options, metadata)
+    _write_all(maps, targets, options, metadata, map_metadata)
     return CaptureRecord(entry.source, "ok", outputs, time.perf_counter() - start,
                          width=width, height=height, tiles=grid.count)
 

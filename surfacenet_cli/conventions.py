@@ -32,6 +32,32 @@ specular   sRGB-encoded                           linear
 =========  =====================================  =========================================
 
 ``--normal-convention directx`` flips the green (Y) channel on output only.
+
+Derived maps (capture output only)
+----------------------------------
+Computed by ``surfacenet capture`` from the four maps above (:mod:`surfacenet_cli.pbr`,
+:mod:`surfacenet_cli.height`); never model outputs, never stacked into tensors.
+
+=========  ========  ======================================  ====================  ================
+map        channels  meaning and range                       PNG / TIFF            EXR
+=========  ========  ======================================  ====================  ================
+basecolor  3         metal/rough base colour, linear RGB in  sRGB-encoded          linear
+                     [0, 1]
+metallic   1         metalness in [0, 1]                     linear grey           linear
+orm        3         R occlusion (always 1: not estimated),  linear RGB            linear
+                     G roughness, B metallic (glTF/Unreal)
+height     1         height integrated from the normals,     linear grey, always   float32, always
+                     scaled to [0, 1] (below)                16-bit                (also ``exr``)
+=========  ========  ======================================  ====================  ================
+
+Height: ``z = value * height_scale + height_offset`` is the surface height in units of the
+pixel pitch (the width of one map pixel), with zero mean over the map; both numbers are in the
+file's metadata (:data:`HEIGHT_SCALE_KEY`, :data:`HEIGHT_OFFSET_KEY`). It is written at 16 bits
+or in float32 whatever ``--format`` says, because an 8-bit or half-float height terraces.
+
+Workflows (:data:`WORKFLOWS`) name sets of maps: ``spec-rough`` (the default: the four model
+maps) and ``metal-rough`` (``basecolor metallic roughness normal orm``, what glTF and Unreal
+want).
 """
 
 from __future__ import annotations
@@ -44,6 +70,15 @@ __all__ = [
     "MapSpec",
     "MAPS",
     "MAP_NAMES",
+    "DERIVED_MAPS",
+    "OUTPUT_MAPS",
+    "OUTPUT_MAP_NAMES",
+    "DERIVED_FROM",
+    "ORM_CHANNELS",
+    "HEIGHT_SCALE_KEY",
+    "HEIGHT_OFFSET_KEY",
+    "WORKFLOWS",
+    "DEFAULT_WORKFLOW",
     "CHANNEL_SLICES",
     "TOTAL_CHANNELS",
     "NORMAL_CONVENTIONS",
@@ -71,6 +106,8 @@ class MapSpec:
         value_range: range of the in-memory values.
         neutral: the value of a "blank" map (flat normal, mid roughness, ...), used by the
             trivial baseline and by tests.
+        high_precision: written as 16-bit in integer files and float32 in EXR whatever the
+            format's own depth (the height map: 8 bits or half floats would terrace it).
     """
 
     name: str
@@ -79,6 +116,7 @@ class MapSpec:
     float_encoding: Literal["linear", "normal_xyz"]
     value_range: tuple[float, float]
     neutral: tuple[float, ...]
+    high_precision: bool = False
 
 
 MAPS: dict[str, MapSpec] = {
@@ -90,6 +128,41 @@ MAPS: dict[str, MapSpec] = {
 
 #: Canonical map order (channel order of stacked tensors and of the model output).
 MAP_NAMES: tuple[str, ...] = tuple(MAPS)
+
+#: Maps capture derives from the model's maps (see the module docstring).
+DERIVED_MAPS: dict[str, MapSpec] = {
+    "basecolor": MapSpec("basecolor", 3, "srgb", "linear", (0.0, 1.0), (0.5, 0.5, 0.5)),
+    "metallic": MapSpec("metallic", 1, "linear", "linear", (0.0, 1.0), (0.0,)),
+    "orm": MapSpec("orm", 3, "linear", "linear", (0.0, 1.0), (1.0, 0.5, 0.0)),
+    "height": MapSpec("height", 1, "linear", "linear", (0.0, 1.0), (0.5,), high_precision=True),
+}
+
+#: Every map capture can write, model maps first; the order of ``--maps`` outputs.
+OUTPUT_MAPS: dict[str, MapSpec] = {**MAPS, **DERIVED_MAPS}
+OUTPUT_MAP_NAMES: tuple[str, ...] = tuple(OUTPUT_MAPS)
+
+#: The model maps each derived map is computed from.
+DERIVED_FROM: dict[str, tuple[str, ...]] = {
+    "basecolor": ("diffuse", "specular"),
+    "metallic": ("diffuse", "specular"),
+    "orm": ("diffuse", "roughness", "specular"),
+    "height": ("normal",),
+}
+
+#: What the R, G, B channels of the ``orm`` map hold (glTF ``occlusionTexture`` reads R,
+#: ``metallicRoughnessTexture`` reads G and B).
+ORM_CHANNELS: tuple[str, str, str] = ("occlusion", "roughness", "metallic")
+
+#: Metadata of a height file: ``z = value * scale + offset`` in pixel pitches, zero mean.
+HEIGHT_SCALE_KEY = "surfacenet:height_scale"
+HEIGHT_OFFSET_KEY = "surfacenet:height_offset"
+
+#: ``--workflow`` names -> the maps they write.
+WORKFLOWS: dict[str, tuple[str, ...]] = {
+    "spec-rough": MAP_NAMES,
+    "metal-rough": ("basecolor", "metallic", "roughness", "normal", "orm"),
+}
+DEFAULT_WORKFLOW = "spec-rough"
 
 
 def _slices() -> dict[str, slice]:
@@ -109,11 +182,11 @@ DEFAULT_NORMAL_CONVENTION = "opengl"
 
 
 def map_spec(name: str) -> MapSpec:
-    """The spec of map ``name``; raises ``ValueError`` listing the valid names."""
+    """The spec of map ``name`` (model or derived); raises ``ValueError`` listing the valid names."""
     try:
-        return MAPS[name]
+        return OUTPUT_MAPS[name]
     except KeyError:
-        raise ValueError(f"unknown map {name!r}; valid maps: {', '.join(MAP_NAMES)}") from None
+        raise ValueError(f"unknown map {name!r}; valid maps: {', '.join(OUTPUT_MAP_NAMES)}") from None
 
 
 def output_filename(stem: str, map_name: str, extension: str) -> str:

@@ -43,7 +43,7 @@ import sys
 import threading
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -482,7 +482,7 @@ def encode_map(map_name: str, values: np.ndarray, *, integer: bool,
     """In-memory map values -> file values and the name of their encoding.
 
     Args:
-        map_name: one of ``conventions.MAP_NAMES``.
+        map_name: one of ``conventions.OUTPUT_MAP_NAMES``.
         values: ``(H, W, C)`` float32 in the in-memory convention (roughness may be ``(H, W)``).
         integer: encode for an 8/16-bit file (values in [0, 1], clipped) or for a float file.
         normal_convention: ``directx`` flips the normal's Y.
@@ -571,8 +571,9 @@ def _map_attributes(map_name: str, encoding: str, normal_convention: str,
 def _colour_space_name(map_name: str, encoding: str) -> str:
     """OIIO colour-space name of a map file (PNG: sRGB chunk or none; EXR: colorInteropID)."""
     if map_spec(map_name).integer_encoding != "srgb":
-        # Normals and roughness are not colours. Labelling them "linear" would make the PNG
-        # writer add a gAMA 1.0 chunk, which browsers and some engines apply to texture data.
+        # Normals, roughness, metallic, ORM and height are not colours. Labelling them "linear"
+        # would make the PNG writer add a gAMA 1.0 chunk, which browsers and some engines apply
+        # to texture data.
         return "data"
     return "srgb_rec709_scene" if encoding == "srgb" else "lin_rec709_scene"
 
@@ -621,6 +622,18 @@ def _check_target(path: str, fmt: FileFormat) -> str:
 #: Rows encoded at a time by :func:`_encode_pixels`: the float temporaries of the encoding stay
 #: band-sized, so writing an 8192² map needs little more than its file-typed pixels.
 _ENCODE_BAND_ROWS = 256
+
+
+def _map_format(map_name: str, file_format: FileFormat) -> FileFormat:
+    """The format a map is really written in: ``high_precision`` maps (height) get 16 bits in
+    integer files and float32 in EXR, whatever the format's own depth."""
+    if not map_spec(map_name).high_precision:
+        return file_format
+    if file_format.integer and file_format.pixel_type != "uint16":
+        return replace(file_format, pixel_type="uint16", description=f"{file_format.description}, 16-bit for this map")
+    if not file_format.integer and file_format.pixel_type != "float":
+        return replace(file_format, pixel_type="float", description=f"{file_format.description}, float for this map")
+    return file_format
 
 
 def _encode_pixels(target: str, map_name: str, values: np.ndarray, file_format: FileFormat,
@@ -691,11 +704,13 @@ def write_map(path: str | os.PathLike, map_name: str, values: np.ndarray, *, fmt
         path: target file; its extension must be the format's (``.png``, ``.tif``/``.tiff``,
             ``.exr``); its folder must exist. An existing file is replaced only once the new one
             is completely written and synced.
-        map_name: one of ``conventions.MAP_NAMES``.
+        map_name: one of ``conventions.OUTPUT_MAP_NAMES``.
         values: ``(H, W, C)`` float32 in the in-memory convention (linear; unit normals, +Y up).
-        fmt: a :data:`FORMATS` key. Integer formats: diffuse/specular sRGB-encoded, roughness
-            linear grey (1 channel), normal (n + 1) / 2, round to nearest, clipped to range. EXR:
-            linear, normals raw XYZ.
+        fmt: a :data:`FORMATS` key. Integer formats: diffuse/specular/basecolor sRGB-encoded,
+            roughness/metallic/height linear grey (1 channel), orm linear RGB, normal
+            (n + 1) / 2, round to nearest, clipped to range. EXR: linear, normals raw XYZ.
+            The height map is always 16-bit in integer formats and float32 in EXR
+            (``MapSpec.high_precision``).
         normal_convention: ``opengl`` or ``directx`` (Y flipped in the file).
         metadata: extra attributes; plain keys get the ``surfacenet:`` prefix (``model`` ->
             ``surfacenet:model``), namespaced or capitalised keys are kept; non-scalar values are
@@ -703,7 +718,8 @@ def write_map(path: str | os.PathLike, map_name: str, values: np.ndarray, *, fmt
 
     The file gets ``Software = "surfacenet <version>"``, ``surfacenet:map``,
     ``surfacenet:encoding``, ``surfacenet:normal_convention`` and a colour-space attribute: sRGB
-    for sRGB-encoded maps, linear Rec. 709 for linear colours, ``data`` for normals and roughness.
+    for sRGB-encoded maps, linear Rec. 709 for linear colours, ``data`` for the other maps
+    (normal, roughness, metallic, orm, height).
 
     Raises:
         ValueError: unknown map, format or convention; values of the wrong shape.
@@ -711,7 +727,7 @@ def write_map(path: str | os.PathLike, map_name: str, values: np.ndarray, *, fmt
             wrong extension, non-finite values); names the path. Nothing is left behind.
     """
     target = os.fspath(path)
-    file_format = get_format(fmt)
+    file_format = _map_format(map_name, get_format(fmt))
     pixels, encoding = _encode_pixels(target, map_name, values, file_format, normal_convention)
     _check_target(target, file_format)
 

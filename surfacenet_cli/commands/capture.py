@@ -14,13 +14,17 @@ from pathlib import Path
 
 import click
 
-from ..conventions import MAP_NAMES, NORMAL_CONVENTIONS
+from ..conventions import DEFAULT_WORKFLOW, NORMAL_CONVENTIONS, OUTPUT_MAP_NAMES, WORKFLOWS
 from ..io import FORMATS
 
+_WORKFLOW_HELP = "; ".join(f"{name}: {','.join(maps)}" for name, maps in WORKFLOWS.items())
 
-def _maps_option(ctx: click.Context, param: click.Parameter, value: str) -> tuple[str, ...]:
+
+def _maps_option(ctx: click.Context, param: click.Parameter, value: str | None) -> tuple[str, ...] | None:
     from ..capture import parse_maps
 
+    if value is None:
+        return None
     try:
         return parse_maps(value)
     except ValueError as exc:
@@ -52,8 +56,11 @@ def _one_line(source: str, message: str) -> str:
 @click.option("-o", "--output", "output_dir", type=click.Path(file_okay=False, path_type=Path),
               help="Folder for the maps (created if missing). Default: beside each photo.")
 @click.option("-r", "--recursive", is_flag=True, help="Look for images in subfolders of folders.")
-@click.option("--maps", "maps", default=",".join(MAP_NAMES), show_default=True, callback=_maps_option,
-              help="Comma-separated maps to write.")
+@click.option("--maps", "maps", default=None, callback=_maps_option, metavar="NAME[,NAME...]",
+              help=f"Comma-separated maps to write, from: {', '.join(OUTPUT_MAP_NAMES)}. With --workflow: "
+                   "added to the workflow's maps.")
+@click.option("--workflow", type=click.Choice(tuple(WORKFLOWS)), default=None,
+              help=f"A set of maps: {_WORKFLOW_HELP}. Default (without --maps): {DEFAULT_WORKFLOW}.")
 @click.option("--format", "fmt", type=click.Choice(tuple(FORMATS)), default="png", show_default=True,
               help="png: 8-bit, png16: 16-bit PNG, tiff: 16-bit TIFF, exr: half float, exr32: float.")
 @click.option("--model", "model", type=click.Path(dir_okay=True, path_type=Path),
@@ -80,12 +87,15 @@ def _one_line(source: str, message: str) -> str:
               help="Refuse photos with more pixels (default: $SURFACENET_MAX_PIXELS or 16384x16384).")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bars (errors are still printed).")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON record per input on stdout.")
-def capture(paths, output_dir, recursive, maps, fmt, model, tile, overlap, batch, flips, skip_existing, shard,
+def capture(paths, output_dir, recursive, maps, workflow, fmt, model, tile, overlap, batch, flips, skip_existing, shard,
             threads, seamless, normal_convention, max_pixels, quiet, as_json) -> None:
     """Estimate diffuse, normal, roughness and specular maps from photos of flat surfaces.
 
     PATH is an image file, a folder of images, or - to read paths from stdin (one per line).
-    Each photo X.jpg gives X_diffuse.png, X_normal.png, X_roughness.png and X_specular.png.
+    Each photo X.jpg gives X_diffuse.png, X_normal.png, X_roughness.png and X_specular.png;
+    --workflow metal-rough gives X_basecolor, X_metallic, X_roughness, X_normal and X_orm
+    (R occlusion = 1, G roughness, B metallic) instead, and --maps height adds a height map
+    integrated from the normals (16-bit PNG or float EXR, its scale in the file's metadata).
     """
     from tqdm import tqdm
 
@@ -95,6 +105,7 @@ def capture(paths, output_dir, recursive, maps, fmt, model, tile, overlap, batch
         capture_image,
         collect_inputs,
         find_conflicts,
+        select_maps,
         shard_entries,
         tile_settings,
     )
@@ -121,7 +132,7 @@ def capture(paths, output_dir, recursive, maps, fmt, model, tile, overlap, batch
         if not quiet:
             click.echo("surfacenet capture: nothing to capture (no paths on stdin)", err=True)
         return
-    options = CaptureOptions(maps=maps, fmt=fmt, output_dir=output_dir, tile=tile, overlap=overlap,
+    options = CaptureOptions(maps=select_maps(maps, workflow), fmt=fmt, output_dir=output_dir, tile=tile, overlap=overlap,
                              batch=batch, flips=int(flips), seamless=seamless, normal_convention=normal_convention,
                              max_pixels=max_pixels, skip_existing=skip_existing)
     conflicts = find_conflicts(entries, options)

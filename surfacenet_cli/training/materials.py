@@ -26,7 +26,9 @@ named          common PBR file naming (``*_Color``, ``*_BaseColor``, ``*_Albedo`
                ``*_ORM`` / ``*_ARM``), or capture's own output ``{stem}_{map}.{ext}``
 =============  ==========================================================================
 
-Metal/rough conversion (linear, after decoding basecolor from sRGB)::
+Metal/rough conversion (linear, after decoding basecolor from sRGB), by
+:func:`surfacenet_cli.pbr.metal_rough_to_diffuse_specular` (the one definition, shared with the
+capture's inverse)::
 
     diffuse  = basecolor * (1 - metallic)
     specular = 0.04 * (1 - metallic) + basecolor * metallic
@@ -49,6 +51,7 @@ from .. import io as sio
 from ..colorspace import srgb_to_linear
 from ..conventions import CHANNEL_SLICES, MAP_NAMES, MAPS, TOTAL_CHANNELS, Encoding
 from ..errors import DatasetError, ImageReadError, SurfaceNetError
+from ..pbr import DIELECTRIC_F0, metal_rough_to_diffuse_specular
 
 __all__ = [
     "STRIP_MAP_ORDER",
@@ -87,9 +90,6 @@ STRIP_ENCODING: dict[str, Encoding] = {
     "roughness": "linear",
     "specular": "linear",
 }
-
-#: F0 of dielectrics in the metal/rough workflow.
-DIELECTRIC_F0 = 0.04
 
 IMAGE_EXTENSIONS: tuple[str, ...] = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".exr", ".bmp", ".tga", ".webp")
 
@@ -281,29 +281,6 @@ def load_strip(path: str | Path, *, encoding: Mapping[str, Encoding] | None = No
     maps = {name: decode_map(tile, name, encoding[name]) for name, tile in zip(STRIP_MAP_ORDER, tiles, strict=True)}
     image = None if render is None else np.clip(_channels(render, 3), 0.0, 1.0)
     return MaterialSample(name=path.stem, maps=maps, image=image, source=str(path), layout="strip")
-
-
-# --------------------------------------------------------------------------- metal / rough
-
-
-def metal_rough_to_diffuse_specular(
-    basecolor: np.ndarray, metallic: np.ndarray | float
-) -> tuple[np.ndarray, np.ndarray]:
-    """Metal/rough -> the paper's diffuse/specular parameterisation.
-
-    Args:
-        basecolor: ``(H, W, 3)`` LINEAR base colour (decode sRGB files first), [0, 1].
-        metallic: ``(H, W, 1)`` or a scalar, [0, 1].
-
-    Returns:
-        ``(diffuse, specular)``, each ``(H, W, 3)`` float32 linear:
-        ``diffuse = basecolor (1 - m)``, ``specular = 0.04 (1 - m) + basecolor m``.
-    """
-    basecolor = np.asarray(basecolor, dtype=np.float32)
-    metallic = np.clip(np.asarray(metallic, dtype=np.float32), 0.0, 1.0)
-    diffuse = basecolor * (1.0 - metallic)
-    specular = DIELECTRIC_F0 * (1.0 - metallic) + basecolor * metallic
-    return diffuse.astype(np.float32), np.broadcast_to(specular, basecolor.shape).astype(np.float32)
 
 
 # ----------------------------------------------------------------------------------- folders

@@ -8,7 +8,7 @@ import pytest
 from onnx import TensorProto, helper, numpy_helper
 from onnx_models import IR_VERSION, OPSET, contract_json, local_generator, local_reference
 
-from surfacenet_cli.capture import estimate_maps
+from surfacenet_cli.capture import derive_maps, estimate_maps
 from surfacenet_cli.contract import METADATA_KEY
 from surfacenet_cli.errors import ModelError
 from surfacenet_cli.session import load_generator
@@ -28,6 +28,29 @@ def test_estimate_maps_subset_matches_the_reference(tmp_path):
     normal = expected[..., 3:6] * 2 - 1
     normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
     np.testing.assert_allclose(maps["normal"], normal, atol=1e-4)
+
+
+def test_estimate_maps_refuses_derived_maps(tmp_path):
+    generator = load_generator(local_generator(tmp_path / "m.onnx"), threads=1)
+    with pytest.raises(ValueError, match="derive_maps"):
+        estimate_maps(generator, np.zeros((32, 32, 3), np.float32), maps=("normal", "height"))
+
+
+def test_derive_maps_passes_model_maps_through_and_bands_the_conversion():
+    rng = np.random.default_rng(3)
+    rows = 600  # over two conversion bands of 256 rows
+    model_maps = {"diffuse": rng.uniform(0, 1, (rows, 5, 3)).astype(np.float32),
+                  "specular": rng.uniform(0, 1, (rows, 5, 3)).astype(np.float32),
+                  "roughness": rng.uniform(0, 1, (rows, 5, 1)).astype(np.float32)}
+    maps, extra = derive_maps(model_maps, ("orm", "roughness", "basecolor"))
+    assert list(maps) == ["roughness", "basecolor", "orm"] and list(extra) == ["orm"]
+    assert maps["roughness"] is model_maps["roughness"]
+    from surfacenet_cli.pbr import diffuse_specular_to_metal_rough
+
+    base, metal = diffuse_specular_to_metal_rough(model_maps["diffuse"], model_maps["specular"])  # in one go
+    np.testing.assert_array_equal(maps["basecolor"], base)
+    np.testing.assert_array_equal(maps["orm"][..., 2:], metal)
+    np.testing.assert_array_equal(maps["orm"][..., 1:2], model_maps["roughness"])
 
 
 def test_runtime_failure_of_the_model_is_a_model_error(tmp_path):

@@ -316,7 +316,7 @@ def test_write_rejects_bad_arguments(tmp_path):
     with pytest.raises(ValueError, match="valid formats"):
         sio.write_map(tmp_path / "a.png", "diffuse", random_map("diffuse"), fmt="gif")
     with pytest.raises(ValueError, match="valid maps"):
-        sio.write_map(tmp_path / "a.png", "height", random_map("diffuse"), fmt="png")
+        sio.write_map(tmp_path / "a.png", "albedo", random_map("diffuse"), fmt="png")
     with pytest.raises(ValueError, match=r"\(H, W, 3\)"):
         sio.write_map(tmp_path / "a.png", "diffuse", np.zeros((16, 16, 1), np.float32), fmt="png")
     with pytest.raises(ValueError, match="opengl"):
