@@ -30,8 +30,15 @@ A normal map that is no exact gradient (any estimated one) gets the nearest heig
   and a ramp across the photo stays a ramp instead of becoming a sawtooth. (This is the
   Neumann-boundary, DCT form of the method, computed with FFTs.)
 
-The result has zero mean. Cost: two real FFTs of the (extended) domain, about 50 bytes per
-pixel of the map at the peak in the mirrored case (a 4096² photo: ~0.8 GB).
+Tilt: the mean slope is removed first, in both cases, so the height has no overall ramp. The
+periodic integration cannot hold a ramp anyway (the mean slope is its DC term); for the mirrored
+one the reason is that the photographed surface is flat by assumption, so a mean slope is a bias
+of the estimated normals, and a bias of 1 degree over a 2048-pixel photo would be a 36-pixel
+ramp, swamping the relief (and, the slope jumping at the mirror lines, ringing at the borders).
+
+The result has zero mean. The transforms run in bands of rows and columns and the extended
+domain is never stored whole: the peak is about 30 bytes per map pixel mirrored, 16
+seamless, besides the normal map (a 4096² map: ~0.5 GB).
 
 Scale and storage
 -----------------
@@ -88,14 +95,23 @@ def _frequencies(size: int, real: bool) -> np.ndarray:
     return w.astype(np.float32)
 
 
-def _mirror(a: np.ndarray, flip_cols: float, flip_rows: float) -> np.ndarray:
-    """``(2H, 2W)`` mirror extension of ``a``; the mirrored copies are multiplied by the signs."""
-    h, w = a.shape
-    out = np.empty((2 * h, 2 * w), np.float32)
-    out[:h, :w] = a
-    out[:h, w:] = flip_cols * a[:, ::-1]
-    out[h:, :w] = flip_rows * a[::-1, :]
-    out[h:, w:] = flip_cols * flip_rows * a[::-1, ::-1]
+# Rows / columns transformed at a time: every temporary of the FFTs stays band-sized (numpy's
+# FFTs use several times their output in working memory), so the peak is a few map-sized arrays.
+_BAND = 128
+
+
+def _row_spectra(slope: np.ndarray, sign: float, extend: bool) -> np.ndarray:
+    """Real FFT of every row of ``slope - mean(slope)``, each row first extended by its mirror
+    image times ``sign`` when ``extend``."""
+    h, w = slope.shape
+    cols = 2 * w if extend else w
+    mean = np.float32(slope.mean(dtype=np.float64))
+    out = np.empty((h, cols // 2 + 1), np.complex64)
+    for top in range(0, h, _BAND):
+        rows = slope[top: top + _BAND] - mean
+        if extend:
+            rows = np.concatenate([rows, sign * rows[:, ::-1]], axis=1)
+        out[top: top + _BAND] = np.fft.rfft(rows, axis=1)
     return out
 
 
@@ -107,38 +123,45 @@ def integrate_slopes(p: np.ndarray, q: np.ndarray, *, seamless: bool) -> np.ndar
         seamless: periodic domain (the height tiles); else mirror-extended (module docstring).
 
     Returns:
-        ``(H, W)`` float32 height in pixel pitches, zero mean.
+        ``(H, W)`` float32 height in pixel pitches, zero mean, without the mean slope (the
+        least-squares height of ``p - mean(p)``, ``q - mean(q)``; module docstring).
     """
     p = np.asarray(p, np.float32)
     q = np.asarray(q, np.float32)
     if p.ndim != 2 or p.shape != q.shape:
         raise ValueError(f"slopes must be two (H, W) arrays of one shape, got {p.shape} and {q.shape}")
     h, w = p.shape
-    if not seamless:
-        # z even about both borders: its column slope is odd across the left/right mirror,
-        # its row slope odd across the top/bottom one.
-        p = _mirror(p, -1.0, 1.0)
-        q = _mirror(q, 1.0, -1.0)
-    rows, cols = p.shape
-    wx = _frequencies(cols, real=True)[None, :]
+    extend = not seamless
+    rows, cols = (2 * h, 2 * w) if extend else (h, w)
+    wx = _frequencies(cols, real=True)
     wy = _frequencies(rows, real=False)[:, None]
-    # Transform one slope at a time and accumulate into the first spectrum, so at most two
-    # spectra and one extended slope array are alive at once.
-    spectrum = np.fft.rfft2(p)
-    del p
-    spectrum *= wx
-    q_spectrum = np.fft.rfft2(q)
-    del q
-    q_spectrum *= wy
-    spectrum += q_spectrum
-    del q_spectrum
-    denominator = wx * wx + wy * wy
-    denominator[denominator == 0] = np.inf  # DC (and all-Nyquist) bins: no slope, height 0
-    spectrum *= -1j
-    spectrum /= denominator
-    z = np.fft.irfft2(spectrum, s=(rows, cols)).astype(np.float32, copy=False)
-    z = np.ascontiguousarray(z[:h, :w])
-    z -= z.mean(dtype=np.float64)
+
+    # The 2-D transform is done as row FFTs, then per band of columns: column FFTs, the
+    # Frankot-Chellappa division, and the inverse column FFTs; last the inverse row FFTs. The
+    # mirror extension is built on the fly: z even about both borders means the column slope p
+    # is odd across the left/right mirror and even across the top/bottom one, q the other way
+    # round; and the bottom half of an extended column is the top half reversed, times that sign.
+    p_rows = _row_spectra(p, -1.0, extend)
+    q_rows = _row_spectra(q, 1.0, extend)
+    for left in range(0, p_rows.shape[1], _BAND):
+        band = slice(left, left + _BAND)
+        p_block, q_block = p_rows[:, band], q_rows[:, band]
+        if extend:
+            p_block = np.concatenate([p_block, p_block[::-1]], axis=0)
+            q_block = np.concatenate([q_block, -q_block[::-1]], axis=0)
+        spectrum = np.fft.fft(p_block, axis=0) * wx[band]
+        spectrum += np.fft.fft(q_block, axis=0) * wy
+        denominator = wx[band] * wx[band] + wy * wy
+        denominator[denominator == 0] = np.inf  # DC (and all-Nyquist) bins: no slope, height 0
+        spectrum *= -1j
+        spectrum /= denominator
+        # Only the top rows of the extended domain are kept; they overwrite p's row spectra.
+        p_rows[:, band] = np.fft.ifft(spectrum, axis=0)[:h]
+    del q_rows
+    z = np.empty((h, w), np.float32)
+    for top in range(0, h, _BAND):
+        z[top: top + _BAND] = np.fft.irfft(p_rows[top: top + _BAND], n=cols, axis=1)[:, :w]
+    z -= np.float32(z.mean(dtype=np.float64))
     return z
 
 
@@ -150,7 +173,7 @@ def height_from_normals(normal: np.ndarray, *, seamless: bool) -> np.ndarray:
         seamless: the map tiles (periodic integration), else mirror-extended.
 
     Returns:
-        ``(H, W)`` float32 height in pixel pitches, zero mean.
+        ``(H, W)`` float32 height in pixel pitches, zero mean, no overall tilt.
     """
     p, q = slopes_from_normals(normal)
     return integrate_slopes(p, q, seamless=seamless)
