@@ -44,13 +44,18 @@ Where ``S <= F0_d`` the pixel is a dielectric (``m = 0``, ``b = d``), as in the 
 forward model is not invertible: a base colour darker than ``F0_d`` (``L(b) <= 0.04``) gives
 ``S <= F0_d`` for every ``m``, and a dark metal and a dark dielectric can give the same
 luminances; such pixels come back as dielectrics. Everywhere else (``m = 0``, or
-``L(b) > 0.04``) the conversion inverts the forward model.
+``L(b) > 0.04``) the conversion inverts the forward model, to rounding once ``L(b) > 0.045``
+(the tolerance costs at most ``1e-6 / (L(b) - 0.04)`` in ``m`` below that).
 
 The inverse is discontinuous at ``S = F0_d`` for dark pixels (``D < F0_d``): there the only
 exact solution of a specular slightly above 0.04 is ``m`` near ``1 - D / 0.04``, so a dark
 dielectric whose predicted F0 is just above 0.04 gets a sizeable metalness over a very dark
 base colour. It renders the same (exactly so in our model) but shows in the metallic map; the
-Khronos converters behave the same way.
+Khronos converters behave the same way. On a photo of a gilded relief on dark paint, the paint
+(estimated diffuse luminance about 0.03, F0 about 0.045) comes out at ``m`` near 0.5. A
+least-squares fit of ``(b, m)`` to all six channels was tried instead of the luminance
+quadratic: same metalness there (those estimates are that close to a dark metal), at ten times
+the cost.
 
 Predicted maps are not on the metal/rough manifold in general: a dielectric F0 other than 0.04
 (the model predicts grey F0 of 0.02-0.08 for plastics, stone, wood) becomes a little
@@ -63,8 +68,8 @@ Occlusion
 The ORM map's R (ambient occlusion) is 1 everywhere: the model does not estimate occlusion and
 1 is glTF's neutral value (what a viewer assumes without an occlusion texture). An occlusion
 derived from the height map was not used: it would depend on the height's absolute scale, which
-normals give only up to the uncertainty of their slopes, and the photo's own shading already
-darkens the cavities in the estimated diffuse.
+normals give only up to the uncertainty of their slopes, and it would darken cavities a second
+time wherever the estimated diffuse kept some of the photo's shading.
 
 Numpy only (no torch): used on the capture path and by the training loaders.
 """
@@ -89,9 +94,9 @@ DIELECTRIC_F0 = 0.04
 #: The occlusion written into the R channel of ORM maps (not estimated; see the module docstring).
 ORM_OCCLUSION = 1.0
 
-# Below this, a denominator of the base colour formulas is replaced by it. The blend weight of
-# the formula that divides by it is then at most (1 - 1e-6)**2 or 1e-12, so the clamp only ever
-# touches a formula that does not count.
+# Below this, a denominator of the base colour formulas is replaced by it. It only matters where
+# that formula's blend weight is negligible: 1 - m < 1e-6 gives the diffuse formula a weight
+# 1 - m**2 < 2e-6, and m < 1e-6 the specular formula a weight m**2 < 1e-12.
 _EPS = 1e-6
 
 
