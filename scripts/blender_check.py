@@ -37,8 +37,23 @@ def _arguments(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--render", type=Path, help="write a preview frame to this PNG")
     parser.add_argument("--size", type=int, default=128, help="preview side in pixels (default 128)")
     parser.add_argument("--samples", type=int, default=8, help="Cycles samples per pixel (default 8)")
+    parser.add_argument("--light", choices=tuple(LIGHTS), default="front",
+                        help="where the point light is: front (beside the camera, default), or grazing the "
+                             "quad from the top, bottom, left or right of the frame")
     # Inside the Blender program, the script's own arguments follow "--".
     return parser.parse_args(argv[argv.index("--") + 1:] if "--" in argv else argv[1:])
+
+
+#: Point light positions (Blender coordinates; the quad spans x, z in [-0.5, 0.5] at y = 0, facing -Y)
+#: and powers: near the camera like a flash, or low over one edge of the frame, where the light
+#: grazes the surface and a tilt of its normals towards the light shows.
+LIGHTS: dict[str, tuple[tuple[float, float, float], float]] = {
+    "front": ((0.4, -1.5, 0.4), 60.0),
+    "top": ((0.0, -0.25, 1.5), 100.0),
+    "bottom": ((0.0, -0.25, -1.5), 100.0),
+    "left": ((-1.5, -0.25, 0.0), 100.0),
+    "right": ((1.5, -0.25, 0.0), 100.0),
+}
 
 
 def _source(socket: bpy.types.NodeSocket) -> tuple[bpy.types.Node, str] | None:
@@ -104,7 +119,7 @@ def check_material(material: bpy.types.Material) -> tuple[dict, list[str]]:
     return report, failures
 
 
-def render_preview(target: Path, size: int, samples: int) -> dict:
+def render_preview(target: Path, size: int, samples: int, light_at: str = "front") -> dict:
     """Render the imported quad head-on to ``target`` (PNG) and describe the frame."""
     scene = bpy.context.scene
     # glTF is +Y up and the quad faces glTF +Z; Blender's importer turns that into Blender -Y,
@@ -116,10 +131,8 @@ def render_preview(target: Path, size: int, samples: int) -> dict:
     camera.rotation_euler = (math.pi / 2, 0.0, 0.0)
     scene.collection.objects.link(camera)
     scene.camera = camera
-    # A light near the camera, like the flash of the photo the maps came from.
     light = bpy.data.objects.new("preview_light", bpy.data.lights.new("preview_light", "POINT"))
-    light.data.energy = 60.0
-    light.location = (0.4, -1.5, 0.4)
+    light.location, light.data.energy = LIGHTS[light_at]
     scene.collection.objects.link(light)
 
     scene.render.engine = "CYCLES"
@@ -164,9 +177,10 @@ def main(argv: list[str]) -> int:
     if len(meshes) != 1 or len(meshes[0].data.vertices) != 4 or len(meshes[0].data.uv_layers) != 1:
         failures.append("expected one quad mesh with one UV layer")
     if args.render is not None and not failures:
-        report["render"] = render_preview(args.render, args.size, args.samples)
-        # A frame of one flat value would mean the quad was missed or rendered black.
-        if report["render"]["mean"] < 0.02 or report["render"]["std"] < 0.005:
+        report["render"] = render_preview(args.render, args.size, args.samples, args.light)
+        # Lit from the front, a frame of one flat value would mean the quad was missed or rendered
+        # black. (A grazing light may rightly leave a quad tilted away from it dark.)
+        if args.light == "front" and (report["render"]["mean"] < 0.02 or report["render"]["std"] < 0.005):
             failures.append(f"the preview frame looks blank (mean {report['render']['mean']}, "
                             f"std {report['render']['std']})")
     report["ok"] = not failures
