@@ -1,5 +1,8 @@
 # surfacenet: `make demo` runs capture on an example with the shipped model; `make test` runs the tests.
-# Both set up .venv first (CPU build of torch, then the package editable with its extras).
+# Both set up .venv first (CPU build of torch, then the package editable with its extras, and the
+# Khronos glTF validator under tools/gltf when npm is there).
+# `make blender-check` loads a captured .gltf into Blender (bpy in its own .venv-blender: ~1 GB,
+# numpy < 2) and renders a preview.
 
 PYTHON ?= python3
 VENV   ?= .venv
@@ -8,17 +11,23 @@ PY     := $(BIN)/python
 STAMP  := $(VENV)/.installed
 DATA   ?= ../shared/data
 MODEL  ?= models/surfacenet-compact.onnx
+BLENDER_VENV ?= .venv-blender
+BPY_VERSION  ?= 5.0.1
+PHOTO  ?= examples/photos/painted_planks.png
 
-.PHONY: install demo test test-fast bench bench-train lint fidelity eval synth clean
+.PHONY: install demo test test-fast bench bench-train lint fidelity eval synth clean blender-venv blender-check
 
 install: $(STAMP)
 
-$(STAMP): setup.cfg pyproject.toml
+$(STAMP): setup.cfg pyproject.toml tools/gltf/package.json tools/gltf/package-lock.json
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	# The CPU wheel of torch first, so that nothing below pulls a multi-GB CUDA build.
 	$(PY) -m pip install --quiet torch==2.13.0
 	$(PY) -m pip install --quiet -e '.[train,test]'
+	# The glTF validator of the material-file tests (they skip without node).
+	if command -v npm >/dev/null; then npm ci --prefix tools/gltf --no-audit --no-fund --silent; \
+	else echo "npm not found: the glTF validator tests will be skipped"; fi
 	touch $(STAMP)
 
 demo: install
@@ -47,5 +56,21 @@ fidelity: install
 eval: install
 	$(BIN)/surfacenet eval --model $(MODEL) --split configs/split.json --data $(DATA) --lighting both --bars --json-out eval.json
 
+# Blender as a Python module, apart from .venv: it pins numpy < 2, which the capture path's
+# OpenImageIO and colour-science do not accept.
+blender-venv: $(BLENDER_VENV)/.installed
+
+$(BLENDER_VENV)/.installed:
+	test -x $(BLENDER_VENV)/bin/python || $(PYTHON) -m venv $(BLENDER_VENV)
+	$(BLENDER_VENV)/bin/python -m pip install --quiet bpy==$(BPY_VERSION)
+	touch $@
+
+# Capture an example photo with its material files, then let Blender import, check and render it.
+blender-check: install blender-venv
+	$(BIN)/surfacenet capture $(PHOTO) -o blender_out --material gltf,mtlx --model $(MODEL)
+	$(BLENDER_VENV)/bin/python scripts/blender_check.py blender_out/$(basename $(notdir $(PHOTO))).gltf \
+		--render blender_out/$(basename $(notdir $(PHOTO)))_preview.png
+	@echo "preview rendered to blender_out/"
+
 clean:
-	rm -rf $(VENV) demo_out .pytest_cache
+	rm -rf $(VENV) $(BLENDER_VENV) demo_out blender_out .pytest_cache tools/gltf/node_modules
