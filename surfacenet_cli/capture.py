@@ -18,10 +18,10 @@ Sharding (:func:`shard_entries`)
     disjoint, their union is the whole batch, their sizes differ by at most one, and the split does
     not depend on the order in which paths were given.
 
-Outputs (:func:`output_paths`)
+Outputs (:func:`output_paths`, :func:`planned_outputs`)
     ``{stem}_{map}.{ext}`` in the output folder, or beside the photo without one. Existing files
     are replaced (atomically) unless ``skip_existing`` is set, in which case a photo whose
-    requested maps *all* exist already is skipped; if only some exist, all are recomputed. Two
+    outputs *all* exist already is skipped; if only some exist, all are recomputed. Two
     photos of one batch that would write the same file (``a.jpg`` and ``a.png`` in one folder,
     or ``x/a.jpg`` and ``y/a.jpg`` into one output folder), or a photo whose output would
     overwrite another photo of the batch, are reported as failed instead of overwriting each
@@ -34,6 +34,16 @@ Maps and workflows (:func:`select_maps`)
     set of maps (``conventions.WORKFLOWS``); the maps written are the union of ``--workflow``'s
     and ``--maps``'s, ``--maps`` alone means exactly those, and neither means the default
     workflow (``spec-rough``, the four model maps).
+
+Material files (``materials``, :mod:`surfacenet_cli.material_files`)
+    ``{stem}.gltf`` (glTF 2.0) and ``{stem}.mtlx`` (MaterialX) beside the maps, referencing
+    them by relative path. A material file implies the maps it references (:func:`all_maps`):
+    glTF basecolor, orm, normal; MaterialX basecolor, metallic, roughness, normal. Material
+    files always reference PNG maps, as glTF 2.0 core only has PNG and JPEG textures: with
+    ``png`` or ``png16`` those are the maps themselves; with ``tiff``, ``exr`` or ``exr32`` an
+    8-bit PNG of each referenced map is written as well (``{stem}_{map}.png``, record key
+    ``{map}_png``). Both formats read OpenGL (+Y up) normal maps, so material files with
+    ``normal_convention="directx"`` are refused (:func:`check_options`).
 
 No partial outputs
     All maps of a photo are computed before anything is written, written to hidden temporary
@@ -74,6 +84,7 @@ from .conventions import (
 from .errors import ImageWriteError, InputError, ModelError
 from .height import height_from_normals, normalise_height
 from .io import get_format, is_readable_image, read_image, write_map
+from .material_files import material_filename, material_maps, parse_materials, write_material
 from .pbr import ORM_OCCLUSION, diffuse_specular_to_metal_rough, pack_orm
 from .session import Generator, finish_maps, output_affine
 from .symmetry import FLIP_COUNTS, flip_averaged
@@ -91,6 +102,10 @@ __all__ = [
     "collect_inputs",
     "shard_entries",
     "output_paths",
+    "PlannedOutput",
+    "all_maps",
+    "planned_outputs",
+    "check_options",
     "find_conflicts",
     "tile_settings",
     "estimate_maps",
@@ -128,7 +143,9 @@ class CaptureOptions:
         seamless: treat photos as tileable (wrap padding).
         normal_convention: ``opengl`` or ``directx`` (normal map files only).
         max_pixels: largest photo (width * height); ``None``: the reader's default.
-        skip_existing: skip a photo whose requested maps all exist.
+        skip_existing: skip a photo whose outputs all exist.
+        materials: material files to write beside the maps (``material_files.MATERIAL_NAMES``:
+            ``gltf``, ``mtlx``); they add the maps they reference (see the module docstring).
     """
 
     maps: tuple[str, ...] = MAP_NAMES
@@ -142,6 +159,7 @@ class CaptureOptions:
     normal_convention: str = DEFAULT_NORMAL_CONVENTION
     max_pixels: int | None = None
     skip_existing: bool = False
+    materials: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -392,6 +410,75 @@ def output_paths(path: Path, maps: Iterable[str], fmt: str, output_dir: Path | N
     return {name: folder / output_filename(path.stem, name, extension) for name in maps}
 
 
+@dataclass(frozen=True)
+class PlannedOutput:
+    """One file :func:`capture_image` writes for a photo.
+
+    Attributes:
+        path: where.
+        map_name: the map it holds (``None`` for a material file).
+        fmt: the map's :data:`surfacenet_cli.io.FORMATS` key (``None`` for a material file).
+        material: the ``material_files.MATERIAL_FORMATS`` key of a material file, else ``None``.
+    """
+
+    path: Path
+    map_name: str | None = None
+    fmt: str | None = None
+    material: str | None = None
+
+
+def all_maps(options: CaptureOptions) -> tuple[str, ...]:
+    """``options.maps`` plus the maps ``options.materials`` reference, in canonical order."""
+    wanted = set(options.maps) | set(material_maps(options.materials))
+    return tuple(n for n in OUTPUT_MAP_NAMES if n in wanted)
+
+
+def planned_outputs(path: Path, options: CaptureOptions) -> dict[str, PlannedOutput]:
+    """Every file a capture of ``path`` writes, by record key (see the module docstring).
+
+    Keys: map names (``{stem}_{map}.{ext}`` in ``options.fmt``), ``{map}_png`` (the 8-bit PNG
+    of a map a material file references, when ``options.fmt`` is not a PNG format) and the
+    material names (``{stem}.gltf``, ``{stem}.mtlx``).
+    """
+    out = {name: PlannedOutput(p, name, options.fmt)
+           for name, p in output_paths(path, all_maps(options), options.fmt, options.output_dir).items()}
+    if not options.materials:
+        return out
+    if get_format(options.fmt).extension != "png":
+        pngs = output_paths(path, material_maps(options.materials), "png", options.output_dir)
+        out.update({f"{name}_png": PlannedOutput(p, name, "png") for name, p in pngs.items()})
+    folder = _output_folder(path, options)
+    for material in options.materials:
+        out[material] = PlannedOutput(folder / material_filename(path.stem, material), material=material)
+    return out
+
+
+def _output_folder(path: Path, options: CaptureOptions) -> Path:
+    """The folder of a photo's outputs: ``options.output_dir``, else the photo's folder."""
+    return options.output_dir if options.output_dir is not None else path.parent
+
+
+def _material_textures(outputs: Mapping[str, PlannedOutput]) -> dict[str, str]:
+    """``{map: file name}`` of the PNG maps the material files reference (all in one folder)."""
+    maps = {o.map_name for o in outputs.values() if o.map_name is not None}
+    return {m: (outputs.get(f"{m}_png") or outputs[m]).path.name for m in maps}
+
+
+def check_options(options: CaptureOptions) -> None:
+    """Refuse settings that cannot work together, before any photo is read.
+
+    Raises:
+        InputError: an unknown material file, or material files with DirectX normal maps.
+    """
+    try:
+        parse_materials(",".join(options.materials))
+    except ValueError as exc:
+        raise InputError(str(exc)) from None
+    if options.materials and options.normal_convention != "opengl":
+        raise InputError("--material needs OpenGL normal maps (+Y up), the convention glTF and MaterialX read; "
+                         f"drop --normal-convention {options.normal_convention}")
+
+
 def find_conflicts(entries: Sequence[InputEntry], options: CaptureOptions) -> dict[str, str]:
     """Entries that would overwrite another entry's outputs or input: ``{source: reason}``.
 
@@ -402,7 +489,7 @@ def find_conflicts(entries: Sequence[InputEntry], options: CaptureOptions) -> di
     owner: dict[str, str] = {}
     conflicts: dict[str, str] = {}
     for entry in valid:
-        for out in output_paths(entry.path, options.maps, options.fmt, options.output_dir).values():
+        for out in (o.path for o in planned_outputs(entry.path, options).values()):
             key = os.path.realpath(out)
             if key in inputs:
                 conflicts[entry.source] = f"{entry.source}: its output {out} would overwrite the input {inputs[key]}"
@@ -413,8 +500,8 @@ def find_conflicts(entries: Sequence[InputEntry], options: CaptureOptions) -> di
                 )
                 break
         else:
-            for out in output_paths(entry.path, options.maps, options.fmt, options.output_dir).values():
-                owner[os.path.realpath(out)] = entry.source
+            for out in planned_outputs(entry.path, options).values():
+                owner[os.path.realpath(out.path)] = entry.source
     return conflicts
 
 
@@ -446,12 +533,16 @@ def _check_writable(folder: Path, source: str) -> None:
         raise ImageWriteError(f"{source}: output folder {folder} is not writable")
 
 
-def _write_all(maps: Mapping[str, np.ndarray], targets: Mapping[str, Path], options: CaptureOptions,
-               metadata: Mapping[str, Any], map_metadata: Mapping[str, Mapping[str, Any]] | None = None) -> None:
-    """Write every map to a hidden temporary file, then rename them all; on failure remove the temps.
+def _write_all(maps: Mapping[str, np.ndarray], outputs: Mapping[str, PlannedOutput], options: CaptureOptions,
+               metadata: Mapping[str, Any], map_metadata: Mapping[str, Mapping[str, Any]] | None = None,
+               *, stem: str = "") -> None:
+    """Write every output to a hidden temporary file, then rename them all; on failure remove the temps.
 
     ``map_metadata``: extra attributes of single maps (the height's scale), over ``metadata``.
+    ``stem``: the material name of material files (the photo's stem).
     """
+    targets = {key: out.path for key, out in outputs.items()}
+    textures = _material_textures(outputs)
     for target in targets.values():
         # Checked before anything is written: a rename onto a folder would fail half-way.
         if target.is_dir():
@@ -462,12 +553,16 @@ def _write_all(maps: Mapping[str, np.ndarray], targets: Mapping[str, Path], opti
         for name, target in targets.items():
             temp = target.with_name(f".{target.stem}.partial-{token}{target.suffix}")
             temps[name] = temp
+            planned = outputs[name]
             try:
+                if planned.material is not None:
+                    write_material(planned.material, temp, stem, textures)
+                    continue
                 # The blend buffer is channels-first; the writer wants channels-last rows. One
                 # map at a time, so only one map-sized copy exists at once.
-                values = np.ascontiguousarray(maps[name])
-                write_map(temp, name, values, fmt=options.fmt, normal_convention=options.normal_convention,
-                          metadata={**metadata, **(map_metadata or {}).get(name, {})})
+                values = np.ascontiguousarray(maps[planned.map_name])
+                write_map(temp, planned.map_name, values, fmt=planned.fmt, normal_convention=options.normal_convention,
+                          metadata={**metadata, **(map_metadata or {}).get(planned.map_name, {})})
                 del values
             except ImageWriteError as exc:
                 # Name the file the user asked for, not our temporary one.
@@ -579,22 +674,23 @@ def capture_image(
     start = time.perf_counter()
     if entry.path is None:
         raise InputError(entry.error or f"{entry.source}: unusable input")
-    targets = output_paths(entry.path, options.maps, options.fmt, options.output_dir)
-    outputs = {name: str(p) for name, p in targets.items()}
-    if options.skip_existing and all(p.is_file() for p in targets.values()):
+    check_options(options)
+    planned = planned_outputs(entry.path, options)
+    outputs = {key: str(out.path) for key, out in planned.items()}
+    if options.skip_existing and all(out.path.is_file() for out in planned.values()):
         return CaptureRecord(entry.source, "skipped", outputs, time.perf_counter() - start)
     _check_writable(options.output_dir if options.output_dir is not None else entry.path.parent, entry.source)
 
     image = read_image(entry.path, max_pixels=options.max_pixels)
     height, width = image.shape[:2]
     try:
-        model_maps, grid = estimate_maps(generator, image, maps=model_maps_for(options.maps), tile=options.tile,
+        model_maps, grid = estimate_maps(generator, image, maps=model_maps_for(all_maps(options)), tile=options.tile,
                                          overlap=options.overlap, batch=options.batch, seamless=options.seamless,
                                          flips=options.flips, on_tile=on_tile)
     except ModelError as exc:
         raise ModelError(f"{exc} (on {entry.source})") from None
     del image
-    maps, map_metadata = derive_maps(model_maps, options.maps, seamless=options.seamless)
+    maps, map_metadata = derive_maps(model_maps, all_maps(options), seamless=options.seamless)
     del model_maps
     metadata = {
         "model": generator.name,
@@ -607,7 +703,7 @@ def capture_image(
         "flips": options.flips,
         "surfacenet_version": __version__,
     }
-    _write_all(maps, targets, options, metadata, map_metadata)
+    _write_all(maps, planned, options, metadata, map_metadata, stem=entry.path.stem)
     return CaptureRecord(entry.source, "ok", outputs, time.perf_counter() - start,
                          width=width, height=height, tiles=grid.count)
 

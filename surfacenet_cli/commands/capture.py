@@ -31,6 +31,15 @@ def _maps_option(ctx: click.Context, param: click.Parameter, value: str | None) 
         raise click.BadParameter(str(exc)) from None
 
 
+def _material_option(ctx: click.Context, param: click.Parameter, value: str | None) -> tuple[str, ...]:
+    from ..material_files import parse_materials
+
+    try:
+        return parse_materials(value or "")
+    except ValueError as exc:
+        raise click.BadParameter(str(exc)) from None
+
+
 def _shard_option(ctx: click.Context, param: click.Parameter, value: str | None) -> tuple[int, int] | None:
     from ..capture import parse_shard
 
@@ -61,6 +70,10 @@ def _one_line(source: str, message: str) -> str:
                    "added to the workflow's maps.")
 @click.option("--workflow", type=click.Choice(tuple(WORKFLOWS)), default=None,
               help=f"A set of maps: {_WORKFLOW_HELP}. Default (without --maps): {DEFAULT_WORKFLOW}.")
+@click.option("--material", "materials", default=None, callback=_material_option, metavar="gltf[,mtlx]",
+              help="Also write material files beside the maps: gltf ({stem}.gltf, glTF 2.0), mtlx ({stem}.mtlx, "
+                   "MaterialX). Adds the maps they reference; with --format tiff/exr/exr32 also 8-bit PNGs of "
+                   "those maps, which the files reference (glTF textures are PNG or JPEG).")
 @click.option("--format", "fmt", type=click.Choice(tuple(FORMATS)), default="png", show_default=True,
               help="png: 8-bit, png16: 16-bit PNG, tiff: 16-bit TIFF, exr: half float, exr32: float.")
 @click.option("--model", "model", type=click.Path(dir_okay=True, path_type=Path),
@@ -87,7 +100,7 @@ def _one_line(source: str, message: str) -> str:
               help="Refuse photos with more pixels (default: $SURFACENET_MAX_PIXELS or 16384x16384).")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bars (errors are still printed).")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON record per input on stdout.")
-def capture(paths, output_dir, recursive, maps, workflow, fmt, model, tile, overlap, batch, flips, skip_existing, shard,
+def capture(paths, output_dir, recursive, maps, workflow, materials, fmt, model, tile, overlap, batch, flips, skip_existing, shard,
             threads, seamless, normal_convention, max_pixels, quiet, as_json) -> None:
     """Estimate diffuse, normal, roughness and specular maps from photos of flat surfaces.
 
@@ -96,6 +109,7 @@ def capture(paths, output_dir, recursive, maps, workflow, fmt, model, tile, over
     --workflow metal-rough gives X_basecolor, X_metallic, X_roughness, X_normal and X_orm
     (R occlusion = 1, G roughness, B metallic) instead, and --maps height adds a height map
     integrated from the normals (16-bit PNG or float EXR, its scale in the file's metadata).
+    --material gltf,mtlx adds X.gltf and X.mtlx, materials that reference the maps.
     """
     from tqdm import tqdm
 
@@ -103,6 +117,7 @@ def capture(paths, output_dir, recursive, maps, workflow, fmt, model, tile, over
         CaptureOptions,
         CaptureRecord,
         capture_image,
+        check_options,
         collect_inputs,
         find_conflicts,
         select_maps,
@@ -134,7 +149,11 @@ def capture(paths, output_dir, recursive, maps, workflow, fmt, model, tile, over
         return
     options = CaptureOptions(maps=select_maps(maps, workflow), fmt=fmt, output_dir=output_dir, tile=tile, overlap=overlap,
                              batch=batch, flips=int(flips), seamless=seamless, normal_convention=normal_convention,
-                             max_pixels=max_pixels, skip_existing=skip_existing)
+                             max_pixels=max_pixels, skip_existing=skip_existing, materials=materials)
+    try:
+        check_options(options)
+    except InputError as exc:
+        raise click.UsageError(str(exc)) from None
     conflicts = find_conflicts(entries, options)
     if shard is not None:
         entries = shard_entries(entries, *shard)
