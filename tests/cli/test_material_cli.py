@@ -70,9 +70,19 @@ def test_exr_capture_adds_png_textures_for_the_material(tmp_path, model):
     (record,) = records(result)
     assert record["outputs"]["basecolor_png"] == str(out / "wall_basecolor.png")
     for name in pngs:
-        # The same values, up to 8-bit quantisation (sRGB steps are at most 1/255 * 12.92 ... in linear).
+        # The same values up to 8-bit quantisation: half a code step is at most 0.0045 in linear
+        # (the sRGB decoding's slope is at most 2.3), plus the half float's rounding.
         np.testing.assert_allclose(read_map(out / f"wall_{name}.png", name), read_map(out / f"wall_{name}.exr", name),
                                    atol=0.01, err_msg=name)
+
+
+def test_a_failed_material_file_leaves_nothing_behind(tmp_path, model):
+    photo = random_photo(tmp_path / "wall.png")
+    out = tmp_path / "out"
+    (out / "wall.mtlx").mkdir(parents=True)  # in the way of the MaterialX file
+    result = invoke(str(photo), "--model", str(model), "-o", str(out), "--material", "gltf,mtlx")
+    assert result.exit_code == 1 and f"{out / 'wall.mtlx'}: a folder of that name exists" in result.stderr
+    assert sorted(p.name for p in out.iterdir()) == ["wall.mtlx"]  # no map, no .gltf, no temporary file
 
 
 def test_material_options_errors(tmp_path, model):
