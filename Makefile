@@ -11,6 +11,8 @@ PY     := $(BIN)/python
 STAMP  := $(VENV)/.installed
 DATA   ?= ../shared/data
 MODEL  ?= models/surfacenet-compact.onnx
+# The commit whose training loop and compact-cpu preset trained 0.2.1 (make bench-train's baseline).
+BASELINE ?= 4791bc1
 BLENDER_VENV ?= .venv-blender
 BPY_VERSION  ?= 5.0.1
 PHOTO  ?= examples/photos/painted_planks.png
@@ -52,7 +54,9 @@ bench: install
 	$(PY) benchmarks/bench_synth.py
 
 bench-train: install
-	$(PY) benchmarks/bench_train.py
+	$(PY) benchmarks/bench_train.py --configs compact --modes bf16 --real --disc-base 32 --threads 2
+	# The real loop of the default preset beside 0.2.1's (its commit's code and preset), one run.
+	$(PY) benchmarks/bench_pipeline.py --preset compact-cpu --baseline $(BASELINE):compact-cpu
 
 fidelity: install
 	$(BIN)/surfacenet fidelity --data $(DATA)/des19

@@ -148,7 +148,8 @@ def summarise(result: dict) -> dict:
             data_wait += d
         for timing in phase["timings"]:
             for key, value in timing.items():
-                parts[key] = parts.get(key, 0.0) + value
+                if key != "data":  # the same reading as data_seconds, listed as waiting for data
+                    parts[key] = parts.get(key, 0.0) + value
     return {"seconds": seconds, "samples": samples, "pixels": pixels, "steps": len(crops),
             "crop": (pixels / samples) ** 0.5, "parts": parts, "data_wait": data_wait,
             "data_cost": result.get("data_cost", {})}
