@@ -53,6 +53,8 @@ __all__ = [
     "recolour_albedo",
     "augment",
     "render_inputs",
+    "metered_highlight_gain",
+    "METERING_STRIDE",
     "MaterialDataset",
     "ProceduralDataset",
     "RealPhotoDataset",
@@ -284,21 +286,33 @@ def augment(
 # ---------------------------------------------------------------------------- rendering
 
 
+#: Metering a tiled photo renders the crop's maps at every METERING_STRIDE-th pixel per axis.
+METERING_STRIDE: int = 4
+
+
 def render_inputs(
     svbrdf: torch.Tensor,
     *,
     generator: torch.Generator | None = None,
     natural_fraction: float = 0.0,
     spread=None,
+    placement: _render.TilePlacement | dict | None = None,
     photo: bool = True,
     **photo_options,
 ) -> torch.Tensor:
     """Training photos of a batch of materials under random scenes, on the maps' device.
 
-    Scenes come from :func:`render.sample_scenes` (flash over the fitted spread; natural light
-    for ``natural_fraction`` of the items), camera settings from
-    :func:`render.sample_photo_params` (exposure, white balance, sensor noise, JPEG), and the
-    radiance becomes a photo through :func:`render.to_photo`.
+    Scenes come from :func:`render.sample_tile_scenes` (flash over the fitted spread; natural
+    light for ``natural_fraction`` of the items), camera settings from
+    :func:`render.sample_photo_params` (exposure, white balance, highlight protection, sensor
+    noise, JPEG), and the radiance becomes a photo through :func:`render.to_photo`.
+
+    With a ``placement`` (:class:`render.TilePlacement`, or a dict of its fields as in a config's
+    ``data.scenes.placement``), a flash photo is the tile of a larger phone photo: the crop is
+    rendered under the phone's scene moved and scaled to the tile (exactly the crop of a render of
+    the whole photo), and the highlight protection is metered on the whole photo
+    (:func:`metered_highlight_gain`), so every tile of a photo gets the same gain. ``None`` draws
+    exactly the photos drawn before placement existed.
 
     Args:
         svbrdf: ``(B, 10, H, W)`` maps (any device; rendering runs there in float32).
@@ -307,25 +321,75 @@ def render_inputs(
             it).
         natural_fraction: share of items lit by natural light instead of the flash.
         spread: a :class:`render.FlashSpread` (default: the fitted one).
+        placement: see above.
         photo: False returns the linear radiance instead of a photo.
         **photo_options: passed to :func:`render.sample_photo_params` (e.g. ``jpeg_probability``).
 
     Returns:
         ``(B, 3, H, W)`` float32 sRGB photo in [0, 1] (or linear radiance).
+
+    Raises:
+        InputError: a placement dict with an unknown key or a bad value.
     """
     if svbrdf.ndim != 4 or svbrdf.shape[1] != TOTAL_CHANNELS:
         raise ValueError(f"svbrdf must be (B, {TOTAL_CHANNELS}, H, W), got {tuple(svbrdf.shape)}")
     device = svbrdf.device
     b = svbrdf.shape[0]
     kwargs = {} if spread is None else {"spread": spread}
-    scenes = _render.sample_scenes(b, generator=generator, device=device, natural_fraction=natural_fraction, **kwargs)
-    radiance = _render.render(svbrdf, scenes)
+    placement = _render.TilePlacement.coerce(placement)
+    scenes = _render.sample_tile_scenes(b, generator=generator, device=device, natural_fraction=natural_fraction,
+                                        placement=placement, **kwargs)
+    radiance = _render.render(svbrdf, scenes.tile)
     if not photo:
         return radiance.float()
     params = _render.sample_photo_params(b, generator=generator, device=device, **photo_options)
     noise_seed = int(torch.randint(0, 2**62, (1,), generator=generator))
     noise_generator = torch.Generator(device=device).manual_seed(noise_seed)
-    return _render.to_photo(radiance, generator=noise_generator, **params.as_kwargs())
+    settings = params.as_kwargs()
+    if placement is not None and params.clip_budget is not None:
+        gain = metered_highlight_gain(svbrdf, scenes, radiance, params)
+        settings.update(exposure=params.exposure * gain, clip_budget=None)
+    return _render.to_photo(radiance, generator=noise_generator, **settings)
+
+
+def metered_highlight_gain(
+    svbrdf: torch.Tensor,
+    scenes: _render.TileScenes,
+    radiance: torch.Tensor,
+    params: _render.PhotoParams,
+    *,
+    stride: int = METERING_STRIDE,
+) -> torch.Tensor:
+    """Highlight-protection gains metered on the whole photo each crop is a tile of.
+
+    A phone exposes the whole photo, so a tile far from the flash gets the same (darkening) gain
+    as the one under it. Where the crop is the photo (``scale == 1``) the gain is metered on the
+    crop's ``radiance``, as :func:`render.to_photo` would. Elsewhere the photo is approximated by
+    the crop's own maps spread over the whole photo, sampled at every ``stride``-th pixel per axis
+    and rendered under the photo's scene (``scenes.photo``): the photo is taken to be the same
+    material throughout, and point sampling (not averaging) keeps each pixel's normal and
+    roughness, so the spread of pixel values near the clip level is that of a full render.
+    Costs ``1 / stride²`` of the crop's render.
+
+    Shape: ``svbrdf`` ``(B, 10, H, W)``, ``radiance`` ``(B, 3, H, W)`` the crop rendered under
+    ``scenes.tile``; returns ``(B,)`` gains in ``[1 / MAX_HIGHLIGHT_DARKENING, 1]``.
+    """
+    if params.clip_budget is None:
+        return torch.ones(svbrdf.shape[0], device=svbrdf.device)
+    gain = torch.empty(svbrdf.shape[0], device=svbrdf.device)
+    tiled = (scenes.scale > 1).to(svbrdf.device)
+    for mask in (~tiled, tiled):
+        if not bool(mask.any()):
+            continue
+        idx = mask.nonzero().flatten()
+        if mask is tiled:
+            sub = svbrdf[idx][..., stride // 2::stride, stride // 2::stride]
+            metered = _render.render(sub, scenes.photo.select(idx))
+        else:
+            metered = radiance[idx]
+        gain[idx] = _render.highlight_gain(metered, params.clip_budget[idx], exposure=params.exposure[idx],
+                                           white_balance=params.white_balance[idx])
+    return gain
 
 
 # ---------------------------------------------------------------------------- datasets

@@ -21,6 +21,7 @@ import torch.nn.functional as F
 
 __all__ = [
     "MAX_HIGHLIGHT_DARKENING",
+    "highlight_gain",
     "linear_to_srgb",
     "srgb_to_linear",
     "jpeg_compress",
@@ -237,6 +238,32 @@ def _highlight_gain(x: torch.Tensor, budget: torch.Tensor) -> torch.Tensor:
         if float(level) > 1.0:
             gains[i] = max(1.0 / float(level), 1.0 / MAX_HIGHLIGHT_DARKENING)
     return gains.reshape(-1, 1, 1, 1)
+
+
+def highlight_gain(
+    radiance: torch.Tensor,
+    clip_budget: float | torch.Tensor,
+    *,
+    exposure: float | torch.Tensor = 1.0,
+    white_balance: torch.Tensor | tuple[float, float, float] | None = None,
+) -> torch.Tensor:
+    """The gain :func:`to_photo`'s highlight protection applies to a photo of ``radiance``.
+
+    Meters one image and applies the result to another: a tile of a large photo is exposed for
+    the whole photo, so the gain is computed from a render of the photo and passed to
+    ``to_photo(tile, exposure=exposure · gain, clip_budget=None)``.
+
+    Shape: ``radiance`` ``(B, 3, H, W)``; ``clip_budget`` and ``exposure`` scalar or ``(B,)``,
+    ``white_balance`` ``(3,)`` or ``(B, 3)``. Returns ``(B,)`` gains in
+    ``[1 / MAX_HIGHLIGHT_DARKENING, 1]``, float32.
+    """
+    with torch.autocast(radiance.device.type, enabled=False):
+        x = _as_float32(radiance.detach())
+        b, device = x.shape[0], x.device
+        x = x * _per_item(exposure, b, device, 1.0)
+        if white_balance is not None:
+            x = x * _per_item(white_balance, b, device, 1.0, channels=3)
+        return _highlight_gain(x, _per_item(clip_budget, b, device, 1.0).reshape(b)).reshape(b)
 
 
 @dataclass(frozen=True)

@@ -32,6 +32,7 @@ from ..conventions import CHANNEL_SLICES, TOTAL_CHANNELS, roughness_to_alpha
 from .photo import (
     MAX_HIGHLIGHT_DARKENING,
     PhotoParams,
+    highlight_gain,
     jpeg_compress,
     linear_to_srgb,
     sample_photo_params,
@@ -45,13 +46,17 @@ from .scenes import (
     SCENES,
     FlashSpread,
     Scene,
+    TilePlacement,
+    TileScenes,
     camera_distance,
     concat_scenes,
     flash_scene,
     make_scene,
     natural_scene,
     paper_eval_scenes,
+    place_scene,
     sample_scenes,
+    sample_tile_scenes,
 )
 
 __all__ = [
@@ -62,6 +67,10 @@ __all__ = [
     # re-exported
     "Scene",
     "FlashSpread",
+    "TilePlacement",
+    "TileScenes",
+    "place_scene",
+    "sample_tile_scenes",
     "DEFAULT_FLASH_SPREAD",
     "DEFAULT_FOV_DEG",
     "DEFAULT_FLASH_INTENSITY",
@@ -75,6 +84,7 @@ __all__ = [
     "sample_scenes",
     "to_photo",
     "MAX_HIGHLIGHT_DARKENING",
+    "highlight_gain",
     "PhotoParams",
     "sample_photo_params",
     "jpeg_compress",

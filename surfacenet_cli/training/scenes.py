@@ -24,15 +24,21 @@ has radiance ``I / (π d²)``; under a directional light of irradiance ``E`` at 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, fields, replace
 
 import torch
+
+from ..errors import InputError
 
 __all__ = [
     "Scene",
     "FlashSpread",
     "DEFAULT_FLASH_SPREAD",
+    "TilePlacement",
+    "TileScenes",
+    "place_scene",
+    "sample_tile_scenes",
     "DEFAULT_FOV_DEG",
     "DEFAULT_FLASH_INTENSITY",
     "camera_distance",
@@ -304,6 +310,136 @@ class FlashSpread:
 DEFAULT_FLASH_SPREAD = FlashSpread()
 
 
+@dataclass(frozen=True)
+class TilePlacement:
+    """Where a training crop sits in the phone photo it is a tile of (tile-faithful training).
+
+    ``surfacenet capture`` cuts a phone photo (up to 2048² and beyond) into tiles at native
+    resolution, so most tiles never contain the flash's highlight. This places the crop as such a
+    tile: the photo's side is ``k`` times the crop's (``k = 1``: the crop is the whole photo, the
+    paper's setting); the phone (camera and flash with the spread's offsets, height ratio and
+    disc, at the height that sees exactly the photo) is above the photo's centre. In crop units
+    the phone's scene is the spread's scene for the photo scaled by ``k`` and moved by
+    ``offset = photo centre − crop centre`` (:func:`place_scene`): the camera is at
+    ``(offset, k · camera_distance(fov))``, flash offsets and disc radius are ``k`` times the
+    spread's, the intensity ``k²`` times, so the irradiance below the flash (the spread's
+    ``ln(I / h²)``) is unchanged.
+
+    Distribution (per item):
+
+    * with probability ``centre_probability``: ``k = 1``, the spread's camera jitter and field of
+      view, exactly the scenes drawn without placement;
+    * otherwise ``ln k`` uniform in ``ln scale_range``, and the crop's position uniform over the
+      photo where the crop fits: ``offset ~ U[−(k − 1), k − 1]²`` (crop units), no further jitter;
+      the field of view is the whole photo's, uniform in ``fov_range_deg`` (``None``: the
+      spread's).
+
+    Why these defaults: capture's advised tile is 192 px (the training crop, 64 px overlap; the
+    contract's fallback is 256 px), and a 2048² photo in 192-px tiles gives ``k = 2048 / 192 ≈
+    10.7`` (256-px tiles: 8, 512-px tiles: 4). Larger photos add tiles that look like those of
+    ``k ≈ 10``: a tile's light and view directions vary ~``1/k`` as much as the photo's, and the
+    angles at which tiles see the flash are set by the position, which is uniform over the photo
+    for every ``k``. Log-uniform gives every octave of photo-to-tile ratio the same weight. A
+    third of the items stay in the paper's setting, which the des19 validation renders (and the
+    flash-centred photos people take of small samples) are. The des19 fit (35–50°) describes the
+    paper's crops; a phone's main camera (23–26 mm equivalent) sees 53–57° across the short side
+    of its 4:3 frame and 67–72° across the long side, hence 55–72° for the whole photo.
+
+    Attributes:
+        centre_probability: share of items with ``k = 1``.
+        scale_range: ``(k_min, k_max)``, ``1 <= k_min <= k_max``, for the other items.
+        fov_range_deg: full field of view of the whole photo for ``k > 1``, or ``None``.
+    """
+
+    centre_probability: float = 0.35
+    scale_range: tuple[float, float] = (1.0, 10.7)
+    fov_range_deg: tuple[float, float] | None = (55.0, 72.0)
+
+    def __post_init__(self) -> None:
+        lo, hi = self.scale_range
+        if not 0.0 <= self.centre_probability <= 1.0:
+            raise InputError(f"placement.centre_probability must be in [0, 1], got {self.centre_probability}")
+        if not 1.0 <= lo <= hi:
+            raise InputError(f"placement.scale_range must be (k_min, k_max) with 1 <= k_min <= k_max, got {self.scale_range}")
+        if self.fov_range_deg is not None and not 0.0 < self.fov_range_deg[0] <= self.fov_range_deg[1] < 180.0:
+            raise InputError(f"placement.fov_range_deg must be (lo, hi) with 0 < lo <= hi < 180, got {self.fov_range_deg}")
+
+    @classmethod
+    def coerce(cls, value: TilePlacement | Mapping[str, object] | None) -> TilePlacement | None:
+        """``value`` as a placement: a :class:`TilePlacement`, a dict of its fields (as in a
+        config's ``data.scenes.placement``; lists become tuples) or ``None`` (no placement).
+
+        Raises:
+            InputError: an unknown key (the message lists the valid ones) or a bad value.
+        """
+        if value is None or isinstance(value, TilePlacement):
+            return value
+        if not isinstance(value, Mapping):
+            raise InputError(f"placement must be a TilePlacement, a dict or None, got {type(value).__name__}")
+        valid = [f.name for f in fields(cls)]
+        unknown = sorted(set(value) - set(valid))
+        if unknown:
+            raise InputError(f"unknown placement key(s) {', '.join(map(repr, unknown))}; valid keys: {', '.join(valid)}")
+        try:
+            return cls(**{k: tuple(float(x) for x in v) if isinstance(v, (list, tuple)) else v
+                          for k, v in value.items()})
+        except (TypeError, ValueError) as exc:
+            raise InputError(f"bad placement {dict(value)!r}: {exc}") from None
+
+    def sample(self, batch: int, generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(scale, offset)``: ``(B,)`` ratios ``k`` and ``(B, 2)`` photo centre − crop centre
+        (crop units), drawn on the CPU as the class docstring says (4 draws per item)."""
+        g = generator
+        centre = _rand((batch,), g).cpu() < self.centre_probability
+        lo, hi = math.log(self.scale_range[0]), math.log(self.scale_range[1])
+        scale = torch.exp(lo + (hi - lo) * _rand((batch,), g).cpu())
+        scale = torch.where(centre, 1.0, scale)
+        offset = (_rand((batch, 2), g).cpu() * 2 - 1) * (scale - 1)[:, None]
+        return scale, offset
+
+
+def place_scene(photo: Scene, scale: torch.Tensor | float, offset: torch.Tensor | Sequence[float]) -> Scene:
+    """The scene of a photo, in the units of a crop of it (a similarity transform).
+
+    ``photo`` is in photo units (the photo spans ``[-1, 1]²``); the crop spans ``[-1, 1]²`` in
+    its own units, the photo is ``scale`` times larger and its centre is at ``offset`` from the
+    crop's. Point lights and the camera move to ``scale · p + (offset, 0)``; intensities are
+    multiplied by ``scale²``, so every irradiance, and thus the radiance of the crop, is the one
+    in the photo (rendering the crop with the result equals cropping a render of the photo).
+    Directional lights do not change.
+
+    Shape: ``scale`` scalar or ``(B,)``, ``offset`` ``(2,)`` or ``(B, 2)``.
+    """
+    b, dev, dt = photo.batch_size, photo.device, photo.camera.dtype
+    k = torch.as_tensor(scale, dtype=dt, device=dev).reshape(-1).expand(b)
+    xy = torch.as_tensor(offset, dtype=dt, device=dev).reshape(-1, 2).expand(b, 2)
+    shift = torch.cat([xy, torch.zeros(b, 1, dtype=dt, device=dev)], 1)
+    return replace(
+        photo,
+        camera=photo.camera * k[:, None] + shift,
+        light_pos=photo.light_pos * k[:, None, None] + shift[:, None],
+        light_intensity=photo.light_intensity * (k * k)[:, None, None],
+    )
+
+
+@dataclass(frozen=True)
+class TileScenes:
+    """Scenes of training crops that are tiles of larger photos (see :class:`TilePlacement`).
+
+    Attributes:
+        tile: the scene in crop units: render the crop's maps with it.
+        photo: the same lights in photo units (the photo spans ``[-1, 1]²``, the camera above its
+            centre): the whole photo's exposure is metered with it.
+        scale: ``(B,)`` photo side / crop side (1: the crop is the photo).
+        offset: ``(B, 2)`` photo centre − crop centre, crop units.
+    """
+
+    tile: Scene
+    photo: Scene
+    scale: torch.Tensor
+    offset: torch.Tensor
+
+
 def _rand(shape: Sequence[int], g: torch.Generator | None) -> torch.Tensor:
     return torch.rand(*shape, generator=g, device=g.device if g is not None else "cpu")
 
@@ -312,35 +448,55 @@ def _randn(shape: Sequence[int], g: torch.Generator | None) -> torch.Tensor:
     return torch.randn(*shape, generator=g, device=g.device if g is not None else "cpu")
 
 
-def _random_flash(b: int, g: torch.Generator | None, spread: FlashSpread, dev: torch.device) -> Scene:
-    fov = spread.fov_range_deg[0] + (spread.fov_range_deg[1] - spread.fov_range_deg[0]) * _rand((b,), g)
+def _random_flash(b: int, g: torch.Generator | None, spread: FlashSpread, dev: torch.device,
+                  placement: TilePlacement | None = None) -> tuple[Scene, torch.Tensor, torch.Tensor]:
+    """Flash scenes over ``spread`` in photo units, and where the crop sits in each photo.
+
+    Returns ``(photo, scale, offset)``: the phone's scene for the photo spanning ``[-1, 1]²``,
+    ``(B,)`` photo-to-crop ratios and ``(B, 2)`` photo centre − crop centre in crop units (see
+    :func:`place_scene`). Without ``placement`` the crop is the photo (scale 1, offset 0) and the
+    draws are those of the fitted spread alone, in their historical order.
+    """
+    u_fov = _rand((b,), g)
     cam_xy = torch.tensor(spread.camera_xy_mean) + _randn((b, 2), g).cpu() * torch.as_tensor(spread.camera_xy_std)
     off_xy = torch.tensor(spread.offset_xy_mean) + _randn((b, 2), g) * torch.tensor(spread.offset_xy_std)
-    dist = camera_distance(fov.cpu())
     ratio = (spread.height_ratio_mean + spread.height_ratio_std * _randn((b,), g).cpu()).clamp(0.2, 1.5)
-    height = dist.cpu() * ratio
-    offset = torch.cat([off_xy.cpu(), (height - dist)[:, None]], 1)
     log_e = spread.log_irradiance_mean + spread.log_irradiance_std * _randn((b,), g).cpu()
-    intensity = torch.exp(log_e) * height**2
     disc = bool((_rand((1,), g) < spread.disc_probability).item())
+    if spread.ambient_probability > 0:
+        uv = _randn((b, 2), g).cpu() * spread.ambient_uv_std
+        amb_ratio = torch.exp(spread.ambient_log_ratio_mean + spread.ambient_log_ratio_std * _randn((b,), g).cpu())
+        on = (_rand((b,), g) < spread.ambient_probability).cpu()
+    fov = spread.fov_range_deg[0] + (spread.fov_range_deg[1] - spread.fov_range_deg[0]) * u_fov.cpu()
+    scale, offset = torch.ones(b), torch.zeros(b, 2)
+    if placement is not None:
+        # Drawn after the spread's draws, so a scene without placement keeps its draws.
+        scale, offset = placement.sample(b, g)
+        tiled = scale > 1
+        if placement.fov_range_deg is not None:
+            lo, hi = placement.fov_range_deg
+            fov = torch.where(tiled, lo + (hi - lo) * u_fov.cpu(), fov)
+        # A tiled photo's camera is above the photo's centre; the tile's position replaces the jitter.
+        cam_xy = torch.where(tiled[:, None], 0.0, cam_xy.cpu())
+    dist = camera_distance(fov)
+    height = dist * ratio
+    offset_xyz = torch.cat([off_xy.cpu(), (height - dist)[:, None]], 1)
+    intensity = torch.exp(log_e) * height**2
     scene = flash_scene(
         b,
         camera_xy=cam_xy.cpu(),
-        fov_deg=fov.cpu(),
-        light_offset=offset,
+        fov_deg=fov,
+        light_offset=offset_xyz,
         intensity=intensity,
         cone_exponent=spread.cone_exponent,
         disc_points=7 if disc else 1,
         disc_radius=spread.disc_radius,
     )
     if spread.ambient_probability > 0:
-        uv = _randn((b, 2), g).cpu() * spread.ambient_uv_std
         direction = torch.nn.functional.normalize(torch.cat([uv, torch.ones(b, 1)], 1), dim=1)
-        ratio = torch.exp(spread.ambient_log_ratio_mean + spread.ambient_log_ratio_std * _randn((b,), g).cpu())
-        on = (_rand((b,), g) < spread.ambient_probability).cpu()
-        irr = (torch.exp(log_e) * ratio * on)[:, None].expand(b, 3)
+        irr = (torch.exp(log_e) * amb_ratio * on)[:, None].expand(b, 3)
         scene = replace(scene, dir_direction=direction[:, None], dir_irradiance=irr[:, None].clone())
-    return scene.to(dev)
+    return scene.to(dev), scale.to(dev), offset.to(dev)
 
 
 def _fibonacci_hemisphere(n: int) -> torch.Tensor:
@@ -464,26 +620,51 @@ def sample_scenes(
     device: torch.device | str | None = None,
     natural_fraction: float = 0.0,
     spread: FlashSpread = DEFAULT_FLASH_SPREAD,
+    placement: TilePlacement | Mapping[str, object] | None = None,
 ) -> Scene:
     """Random training scenes: flash scenes over ``spread``, natural ones with ``natural_fraction``.
 
     Deterministic for a generator state (draws happen on the generator's device, results are moved
-    to ``device``). Items keep their order; light lists are padded with unused slots.
+    to ``device``). Items keep their order; light lists are padded with unused slots. With a
+    ``placement`` the flash scenes light the crop as a tile of a larger photo (the ``tile`` scene of
+    :func:`sample_tile_scenes`); ``None`` draws exactly the scenes drawn before placement existed.
+    """
+    return sample_tile_scenes(batch, generator=generator, device=device, natural_fraction=natural_fraction,
+                              spread=spread, placement=placement).tile
+
+
+def sample_tile_scenes(
+    batch: int,
+    *,
+    generator: torch.Generator | None = None,
+    device: torch.device | str | None = None,
+    natural_fraction: float = 0.0,
+    spread: FlashSpread = DEFAULT_FLASH_SPREAD,
+    placement: TilePlacement | Mapping[str, object] | None = None,
+) -> TileScenes:
+    """:func:`sample_scenes` with the photo each crop is a tile of (see :class:`TilePlacement`).
+
+    Naturally lit items have no phone light to place: they keep their scene (scale 1, offset 0),
+    as do all items without ``placement``.
     """
     if not 0.0 <= natural_fraction <= 1.0:
         raise ValueError(f"natural_fraction must be in [0, 1], got {natural_fraction}")
+    placement = TilePlacement.coerce(placement)
     dev = torch.device(device) if device is not None else torch.device("cpu")
     is_natural = (_rand((batch,), generator) < natural_fraction).cpu()
-    flash = _random_flash(batch, generator, spread, torch.device("cpu"))
-    if not bool(is_natural.any()):
-        return flash.to(dev)
-    natural = natural_scene(batch, generator=generator, fov_deg=spread.fov_range_deg[0]
-                            + (spread.fov_range_deg[1] - spread.fov_range_deg[0]) * _rand((batch,), generator).cpu())
-    if bool(is_natural.all()):
-        return natural.to(dev)
-    both = concat_scenes([flash, natural])
-    idx = torch.arange(batch) + batch * is_natural.long()
-    return both.select(idx).to(dev)
+    photo, scale, offset = _random_flash(batch, generator, spread, torch.device("cpu"), placement)
+    if bool(is_natural.any()):
+        natural = natural_scene(batch, generator=generator, fov_deg=spread.fov_range_deg[0]
+                                + (spread.fov_range_deg[1] - spread.fov_range_deg[0]) * _rand((batch,), generator).cpu())
+        if bool(is_natural.all()):
+            photo = natural
+        else:
+            idx = torch.arange(batch) + batch * is_natural.long()
+            photo = concat_scenes([photo, natural]).select(idx)
+        scale = torch.where(is_natural, 1.0, scale)
+        offset = torch.where(is_natural[:, None], 0.0, offset)
+    tile = photo if placement is None else place_scene(photo, scale, offset)
+    return TileScenes(tile=tile.to(dev), photo=photo.to(dev), scale=scale.to(dev), offset=offset.to(dev))
 
 
 def relighting_scenes(
