@@ -24,6 +24,7 @@ each batch of maps.
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import warnings
@@ -54,6 +55,7 @@ __all__ = [
     "augment",
     "render_inputs",
     "metered_highlight_gain",
+    "metering_samples",
     "METERING_STRIDE",
     "MaterialDataset",
     "ProceduralDataset",
@@ -286,8 +288,8 @@ def augment(
 # ---------------------------------------------------------------------------- rendering
 
 
-#: Metering a tiled photo renders the crop's maps at every METERING_STRIDE-th pixel per axis.
-METERING_STRIDE: int = 4
+#: Metering a tiled photo renders 1 / METERING_STRIDE² of the crop's pixels (see metered_highlight_gain).
+METERING_STRIDE: int = 2
 
 
 def render_inputs(
@@ -352,6 +354,24 @@ def render_inputs(
     return _render.to_photo(radiance, generator=noise_generator, **settings)
 
 
+@functools.lru_cache(maxsize=16)
+def _metering_order(height: int, width: int, count: int) -> torch.Tensor:
+    # A fixed pseudo-random order, so a photo's gain depends on its maps and scene only.
+    return torch.randperm(height * width, generator=torch.Generator().manual_seed(height * 100003 + width))[:count]
+
+
+def metering_samples(svbrdf: torch.Tensor, stride: int = METERING_STRIDE) -> torch.Tensor:
+    """Maps of a stand-in for the whole photo: ``1 / stride²`` of the crop's pixels, shuffled.
+
+    Shape: ``(B, 10, H, W)`` in, ``(B, 10, H // stride, W // stride)`` out; every output pixel is
+    one input pixel (a fixed pseudo-random choice and order, the same for every item).
+    """
+    b, c, h, w = svbrdf.shape
+    ph, pw = max(h // stride, 1), max(w // stride, 1)
+    order = _metering_order(h, w, ph * pw).to(svbrdf.device)
+    return svbrdf.flatten(2)[:, :, order].reshape(b, c, ph, pw)
+
+
 def metered_highlight_gain(
     svbrdf: torch.Tensor,
     scenes: _render.TileScenes,
@@ -364,12 +384,15 @@ def metered_highlight_gain(
 
     A phone exposes the whole photo, so a tile far from the flash gets the same (darkening) gain
     as the one under it. Where the crop is the photo (``scale == 1``) the gain is metered on the
-    crop's ``radiance``, as :func:`render.to_photo` would. Elsewhere the photo is approximated by
-    the crop's own maps spread over the whole photo, sampled at every ``stride``-th pixel per axis
-    and rendered under the photo's scene (``scenes.photo``): the photo is taken to be the same
-    material throughout, and point sampling (not averaging) keeps each pixel's normal and
-    roughness, so the spread of pixel values near the clip level is that of a full render.
-    Costs ``1 / stride²`` of the crop's render.
+    crop's ``radiance``, as :func:`render.to_photo` would. Elsewhere the photo is taken to be the
+    crop's material throughout: :func:`metering_samples` (``1 / stride²`` of the crop's pixels,
+    each with its own normal, roughness and albedo, in a shuffled order) laid over the whole photo
+    and rendered under the photo's scene (``scenes.photo``). Shuffling makes what lies under the
+    flash a fair sample of the crop: stretching the crop once over the photo instead puts the
+    same corner of the crop under every photo's flash. Measured against metering a full render
+    of the photo (the crop tiled ``k × k``; ``benchmarks/bench_placement.py metering``), the
+    shuffled stand-in at stride 2 is as close as that reference is to itself with the tiling
+    shifted by half a crop. Costs ``1 / stride²`` of the crop's render.
 
     Shape: ``svbrdf`` ``(B, 10, H, W)``, ``radiance`` ``(B, 3, H, W)`` the crop rendered under
     ``scenes.tile``; returns ``(B,)`` gains in ``[1 / MAX_HIGHLIGHT_DARKENING, 1]``.
@@ -383,12 +406,11 @@ def metered_highlight_gain(
             continue
         idx = mask.nonzero().flatten()
         if mask is tiled:
-            sub = svbrdf[idx][..., stride // 2::stride, stride // 2::stride]
-            metered = _render.render(sub, scenes.photo.select(idx))
+            metered = _render.render(metering_samples(svbrdf[idx], stride), scenes.photo.select(idx))
         else:
             metered = radiance[idx]
         gain[idx] = _render.highlight_gain(metered, params.clip_budget[idx], exposure=params.exposure[idx],
-                                           white_balance=params.white_balance[idx])
+                                           white_balance=params.white_balance[idx], sample=mask is tiled)
     return gain
 
 

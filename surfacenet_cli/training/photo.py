@@ -223,18 +223,26 @@ def to_photo(
 MAX_HIGHLIGHT_DARKENING: float = 3.0
 
 
-def _highlight_gain(x: torch.Tensor, budget: torch.Tensor) -> torch.Tensor:
+def _highlight_gain(x: torch.Tensor, budget: torch.Tensor, sample: bool = False) -> torch.Tensor:
     """``(B, 1, 1, 1)`` gains in [1 / MAX_HIGHLIGHT_DARKENING, 1] that leave at most ``budget`` of
-    each item's pixels above 1 where the floor allows."""
+    each item's pixels above 1 where the floor allows (``sample``: see :func:`highlight_gain`)."""
     brightest = x.amax(1).flatten(1)  # (B, N)
     n = brightest.shape[1]
     gains = torch.ones(x.shape[0], device=x.device, dtype=x.dtype)
     for i in range(x.shape[0]):
-        allowed = int(math.floor(float(budget[i].clamp(0.0, 1.0)) * n))
-        if allowed >= n:
-            continue
-        # The (allowed + 1)-th brightest pixel is brought down to 1: at most `allowed` stay above.
-        level = torch.topk(brightest[i], allowed + 1).values[-1]
+        share = float(budget[i].clamp(0.0, 1.0))
+        if sample:
+            # The rank-th brightest of n samples has an expected share rank / (n + 1) above it.
+            rank = min(max(share * (n + 1), 1.0), float(n))
+            top = torch.topk(brightest[i], math.ceil(rank)).values
+            lo = math.floor(rank)
+            level = top[lo - 1] + (rank - lo) * (top[-1] - top[lo - 1])
+        else:
+            allowed = int(math.floor(share * n))
+            if allowed >= n:
+                continue
+            # The (allowed + 1)-th brightest pixel is brought down to 1: at most `allowed` stay above.
+            level = torch.topk(brightest[i], allowed + 1).values[-1]
         if float(level) > 1.0:
             gains[i] = max(1.0 / float(level), 1.0 / MAX_HIGHLIGHT_DARKENING)
     return gains.reshape(-1, 1, 1, 1)
@@ -246,12 +254,18 @@ def highlight_gain(
     *,
     exposure: float | torch.Tensor = 1.0,
     white_balance: torch.Tensor | tuple[float, float, float] | None = None,
+    sample: bool = False,
 ) -> torch.Tensor:
     """The gain :func:`to_photo`'s highlight protection applies to a photo of ``radiance``.
 
     Meters one image and applies the result to another: a tile of a large photo is exposed for
     the whole photo, so the gain is computed from a render of the photo and passed to
-    ``to_photo(tile, exposure=exposure · gain, clip_budget=None)``.
+    ``to_photo(tile, exposure=exposure · gain, clip_budget=None)``. With ``sample=True`` the
+    pixels are a sample of a much larger photo's: the level brought down to 1 is the order
+    statistic with an expected share ``clip_budget`` above it (rank ``budget · (n + 1)`` from the
+    top, interpolated; at least the brightest), instead of the ``floor(budget · n) + 1``-th
+    brightest that caps an ``n``-pixel photo's own clipped share (one rank lower, a bias of
+    ``1 / (budget · n)`` in the share when few pixels are allowed).
 
     Shape: ``radiance`` ``(B, 3, H, W)``; ``clip_budget`` and ``exposure`` scalar or ``(B,)``,
     ``white_balance`` ``(3,)`` or ``(B, 3)``. Returns ``(B,)`` gains in
@@ -263,7 +277,7 @@ def highlight_gain(
         x = x * _per_item(exposure, b, device, 1.0)
         if white_balance is not None:
             x = x * _per_item(white_balance, b, device, 1.0, channels=3)
-        return _highlight_gain(x, _per_item(clip_budget, b, device, 1.0).reshape(b)).reshape(b)
+        return _highlight_gain(x, _per_item(clip_budget, b, device, 1.0).reshape(b), sample).reshape(b)
 
 
 @dataclass(frozen=True)
