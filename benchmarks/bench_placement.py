@@ -16,8 +16,8 @@ All on ONE thread (``torch.set_num_threads(1)``), times in CPU seconds of this p
   ``ln gain``, also for the reference with the tiling shifted by half a crop (how much the gain
   depends on what lies under the flash) and for metering the tile alone.
 * ``brightness``: mean of corner tiles over centre tiles of one photo (k = 10: tiles at offsets
-  (±9, ±9) and (0, 0)), linear radiance and the 8-bit photo (metered gain, no noise or JPEG), at
-  a field of view of 40° and 70°.
+  (±9, ±9) and (0, 0)), of the 8-bit photo (metered gain, no noise or JPEG) decoded to linear
+  and as encoded, at a field of view of 40° and 70°.
 """
 
 from __future__ import annotations
@@ -150,12 +150,12 @@ def brightness(args: argparse.Namespace) -> None:
                 gain = datasets.metered_highlight_gain(maps, scenes, radiance, params)
                 photo = R.to_photo(radiance, exposure=params.exposure * gain, white_balance=params.white_balance)
                 key = "centre" if off == (0.0, 0.0) else "corner"
-                lin[key].append(radiance.mean())
+                lin[key].append(R.srgb_to_linear(photo).mean())
                 srgb[key].append(photo.mean())
         ratio_lin = float(torch.stack(lin["corner"]).mean() / torch.stack(lin["centre"]).mean())
         ratio_srgb = float(torch.stack(srgb["corner"]).mean() / torch.stack(srgb["centre"]).mean())
-        print(f"fov {fov:.0f}°, k = {k:.0f}: corner / centre tile mean  radiance {ratio_lin:.3f}, "
-              f"8-bit photo {ratio_srgb:.3f}  (photo means: centre {float(torch.stack(srgb['centre']).mean()):.3f}, "
+        print(f"fov {fov:.0f}°, k = {k:.0f}: corner / centre tile mean of the photo: linear {ratio_lin:.3f}, "
+              f"sRGB-encoded {ratio_srgb:.3f}  (photo means: centre {float(torch.stack(srgb['centre']).mean()):.3f}, "
               f"corner {float(torch.stack(srgb['corner']).mean()):.3f})")
         # The flash alone, flat white Lambertian, mean height ratio: the geometric falloff.
         d = 1 / math.tan(math.radians(fov) / 2)

@@ -51,7 +51,9 @@ key                        meaning
                            names are kept (validation names always dropped)
 ``data.real_photos``       list of ``{path, weight}`` photo folders for the unlabeled stream;
                            the split file's ``real_holdout`` photos are left out
-``data.scenes``            keyword arguments of ``render.sample_scenes`` (e.g. natural_fraction)
+``data.scenes``            keyword arguments of ``datasets.render_inputs``: ``natural_fraction``;
+                           ``placement``: a dict of ``scenes.TilePlacement`` fields (``{}`` = its
+                           defaults) to render crops as tiles of larger phone photos
 ``data.augment``           ``flip`` / ``rotate``: random flips and 90° turns of the material;
                            ``scale_range``: window side / crop side, log-uniform (zoom);
                            ``albedo_gain`` / ``albedo_saturation``: log-uniform ranges of the
