@@ -349,11 +349,16 @@ class TilePlacement:
         centre_probability: share of items with ``k = 1``.
         scale_range: ``(k_min, k_max)``, ``1 <= k_min <= k_max``, for the other items.
         fov_range_deg: full field of view of the whole photo for ``k > 1``, or ``None``.
+        height_ratio: flash height / camera height for ``k > 1``, or ``None`` (the spread's
+            fitted 0.54 ± 0.16). A phone's flash sits beside its lens, ~1 cm from it at 20–100 cm
+            from the surface: 1.0. The fitted ratio, under a phone's field of view, would light the
+            corners of a flat white photo with 0.14 of the centre's irradiance instead of ~0.4.
     """
 
     centre_probability: float = 0.35
     scale_range: tuple[float, float] = (1.0, 10.7)
     fov_range_deg: tuple[float, float] | None = (55.0, 72.0)
+    height_ratio: float | None = 1.0
 
     def __post_init__(self) -> None:
         lo, hi = self.scale_range
@@ -363,6 +368,8 @@ class TilePlacement:
             raise InputError(f"placement.scale_range must be (k_min, k_max) with 1 <= k_min <= k_max, got {self.scale_range}")
         if self.fov_range_deg is not None and not 0.0 < self.fov_range_deg[0] <= self.fov_range_deg[1] < 180.0:
             raise InputError(f"placement.fov_range_deg must be (lo, hi) with 0 < lo <= hi < 180, got {self.fov_range_deg}")
+        if self.height_ratio is not None and not 0.2 <= self.height_ratio <= 1.5:
+            raise InputError(f"placement.height_ratio must be in [0.2, 1.5] or null, got {self.height_ratio}")
 
     @classmethod
     def coerce(cls, value: TilePlacement | Mapping[str, object] | None) -> TilePlacement | None:
@@ -476,6 +483,8 @@ def _random_flash(b: int, g: torch.Generator | None, spread: FlashSpread, dev: t
         if placement.fov_range_deg is not None:
             lo, hi = placement.fov_range_deg
             fov = torch.where(tiled, lo + (hi - lo) * u_fov.cpu(), fov)
+        if placement.height_ratio is not None:
+            ratio = torch.where(tiled, placement.height_ratio, ratio)
         # A tiled photo's camera is above the photo's centre; the tile's position replaces the jitter.
         cam_xy = torch.where(tiled[:, None], 0.0, cam_xy.cpu())
     dist = camera_distance(fov)

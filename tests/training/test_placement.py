@@ -15,7 +15,7 @@ import torch
 from surfacenet_cli.errors import InputError
 from surfacenet_cli.training import datasets
 from surfacenet_cli.training import render as R
-from surfacenet_cli.training.trainer import _render_inputs
+from surfacenet_cli.training.stream import _render_inputs
 
 
 def random_svbrdf(b: int, size: int, *, seed: int, rough: tuple[float, float] = (0.1, 0.95), tilt: float = 0.4,
@@ -131,6 +131,15 @@ def test_tile_scenes_put_the_phone_above_the_photo_centre():
     e_photo = s.photo.light_intensity / s.photo.light_pos[..., 2:3] ** 2
     torch.testing.assert_close(e_tile, e_photo, rtol=1e-5, atol=0)
     torch.testing.assert_close(s.tile.dir_irradiance, s.photo.dir_irradiance)
+    # A tiled photo's flash is at the camera's height (beside the lens); k = 1 keeps the fitted
+    # spread of heights (mean 0.54).
+    ratio = s.photo.light_pos[:, 0, 2] / s.photo.camera[:, 2]
+    torch.testing.assert_close(ratio[tiled], torch.ones(int(tiled.sum())))
+    assert abs(float(ratio[~tiled].mean()) - spread.height_ratio_mean) < 0.02
+    fitted = R.sample_tile_scenes(b, generator=torch.Generator().manual_seed(1),
+                                  placement=R.TilePlacement(scale_range=(2.0, 8.0), height_ratio=None))
+    assert abs(float((fitted.photo.light_pos[:, 0, 2] / fitted.photo.camera[:, 2]).mean())
+               - spread.height_ratio_mean) < 0.02
 
 
 def test_natural_scenes_are_not_placed():
@@ -170,7 +179,8 @@ def test_rendering_the_tile_equals_cropping_a_render_of_the_whole_photo(crop, wi
     fast = R.render(maps[..., top:top + crop, left:left + crop], tile)
     torch.testing.assert_close(fast, reference, rtol=1e-10, atol=1e-12)
     fast32 = R.render(maps[..., top:top + crop, left:left + crop].float(), R.place_scene(photo, k, (-centre * k).float()))
-    torch.testing.assert_close(fast32, reference.float(), rtol=2e-4, atol=1e-5)
+    # float32 near a sharp GGX peak (radiance ~70): relative error up to ~5e-4.
+    torch.testing.assert_close(fast32, reference.float(), rtol=1e-3, atol=1e-5)
 
 
 # --------------------------------------------------------------------- exposure of the whole photo
