@@ -228,7 +228,9 @@ PRESETS: dict[str, dict[str, Any]] = {
                 {"type": "material_folder", "path": "pbr", "weight": 0.6, "split": "pbr"},
                 {"type": "deschaintre", "path": "des19/gt", "weight": 0.4, "split": "des19"},
             ],
-            "scenes": {"natural_fraction": 0.3},
+            # Flash crops rendered as tiles of larger phone photos (scenes.TilePlacement defaults):
+            # capture's tiles of a 2048² photo mostly never see the highlight.
+            "scenes": {"natural_fraction": 0.3, "placement": {}},
             "num_workers": 1,
         },
         "validation": {"every": 1000},

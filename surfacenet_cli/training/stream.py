@@ -239,6 +239,9 @@ class DataStream:
         self.swap_normals = float(aug.get("swap_normals", 0.0))
         self.flat_normals = float(aug.get("flat_normals", 0.0))
         self.scenes = dict(data.get("scenes", {}))
+        from .scenes import TilePlacement
+
+        TilePlacement.coerce(self.scenes.get("placement"))  # a bad placement fails here, not at step 1
 
     def summary(self) -> dict[str, Any]:
         """What the stream draws from (goes into checkpoints and exported models)."""
