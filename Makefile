@@ -13,11 +13,16 @@ DATA   ?= ../shared/data
 MODEL  ?= models/surfacenet-compact.onnx
 # The commit whose training loop and compact-cpu preset trained 0.2.1 (make bench-train's baseline).
 BASELINE ?= 4791bc1
+# make train: the preset's run in $(RUN), resumed when it has a checkpoint, else started from $(INIT)
+# (INIT= trains from scratch). make train-gpu: the same recipe on a CUDA GPU (preset compact-gpu).
+PRESET ?= compact-cpu
+RUN    ?= runs/$(PRESET)
+INIT   ?= models/checkpoints/surfacenet-compact.pt
 BLENDER_VENV ?= .venv-blender
 BPY_VERSION  ?= 5.0.1
 PHOTO  ?= examples/photos/painted_planks.png
 
-.PHONY: install demo test test-fast wheel bench bench-train lint fidelity eval synth clean blender-venv blender-check
+.PHONY: install demo test test-fast wheel bench bench-train train train-gpu lint fidelity eval synth clean blender-venv blender-check
 
 install: $(STAMP)
 
@@ -52,6 +57,13 @@ lint: install
 bench: install
 	$(PY) benchmarks/bench_capture.py --model $(MODEL)
 	$(PY) benchmarks/bench_synth.py
+
+train: install
+	@if [ -f $(RUN)/last.pt ]; then set -x; $(BIN)/surfacenet train --resume $(RUN)/last.pt $(TRAIN_ARGS); \
+	else set -x; $(BIN)/surfacenet train --preset $(PRESET) -o $(RUN) $(if $(INIT),--init-from $(INIT)) $(TRAIN_ARGS); fi
+
+train-gpu:
+	$(MAKE) train PRESET=compact-gpu
 
 bench-train: install
 	$(PY) benchmarks/bench_train.py --configs compact --modes bf16 --real --disc-base 32 --threads 2
