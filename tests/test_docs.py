@@ -10,9 +10,12 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+import click
 import pytest
 
-from surfacenet_cli.cli import COMMANDS
+from surfacenet_cli.cli import COMMANDS, main
+from surfacenet_cli.conventions import OUTPUT_MAP_NAMES
+from surfacenet_cli.material_files import MATERIAL_NAMES
 
 ROOT = Path(__file__).resolve().parents[1]
 PAGES = sorted([ROOT / "README.md", *(ROOT / "docs").glob("*.md"), *(ROOT / "models").glob("*.md")])
@@ -119,6 +122,83 @@ def test_commands_shown_exist():
     assert {"capture", "train", "eval"} <= shown
     unknown = sorted(shown - set(COMMANDS))
     assert not unknown, f"commands shown in the docs but not in the CLI: {unknown}"
+
+
+def _command(name: str) -> click.Command:
+    command = main.get_command(click.Context(main), name)
+    assert command is not None, name
+    return command
+
+
+def _options(command: click.Command) -> dict[str, click.Option]:
+    """Every spelling of every option of ``command`` (``-o`` and ``--output`` alike)."""
+    return {name: param for param in command.params if isinstance(param, click.Option)
+            for name in (*param.opts, *param.secondary_opts)}
+
+
+def shown_invocations(text: str) -> list[tuple[str, list[str]]]:
+    """``(command, arguments)`` of every ``surfacenet NAME ...`` written as code in ``text``.
+
+    A command line ends at a shell comment, a pipe, ``;``, ``&&``, a redirection or the end of
+    its line (``\\`` continues it); backticks inside a fenced block are part of the command.
+    """
+    found = []
+    for match in re.finditer(r"```.*?```|`[^`\n]+`", text, re.S):
+        code = match.group(0).strip("`").replace("\\\n", " ")
+        for line in code.splitlines():
+            for m in re.finditer(r"(?<![\w/.'$-])surfacenet (?!-)([a-z][a-z-]*)(.*)", line):
+                rest = re.split(r"\s#|\s\||;|&&|\s>|\s<", m.group(2))[0]
+                found.append((m.group(1), rest.split()))
+    return found
+
+
+def test_shown_invocations_are_parsed():
+    text = ("```sh\nsurfacenet capture a.jpg -o out \\\n    --maps height   # note --not\n"
+            "find . | surfacenet capture - --json | jq .\n```\nand `surfacenet train --preset paper`.")
+    assert shown_invocations(text) == [("capture", ["a.jpg", "-o", "out", "--maps", "height"]),
+                                       ("capture", ["-", "--json"]), ("train", ["--preset", "paper"])]
+
+
+def test_options_shown_exist():
+    """Every option written after ``surfacenet NAME`` in the docs is an option of that command,
+    and a value shown for a choice option (``--workflow metal-rough``) or for ``--maps`` and
+    ``--material`` is a valid one (placeholders in capitals and ``$VARS`` are not checked)."""
+    valid_lists = {"--maps": set(OUTPUT_MAP_NAMES), "--material": set(MATERIAL_NAMES)}
+    problems = []
+    for page in PAGES:
+        for name, args in shown_invocations(page.read_text(encoding="utf-8")):
+            if name not in COMMANDS:
+                continue  # test_commands_shown_exist reports it
+            options = _options(_command(name))
+            for k, arg in enumerate(args):
+                if not arg.startswith("-") or arg == "-":
+                    continue
+                flag, _, inline = arg.partition("=")
+                where = f"{page.relative_to(ROOT)}: surfacenet {name} {flag}"
+                if flag not in options:
+                    problems.append(f"{where}: no such option")
+                    continue
+                option = options[flag]
+                if option.is_flag or option.count:
+                    continue
+                value = inline or (args[k + 1] if k + 1 < len(args) else "")
+                if not re.fullmatch(r"[a-z0-9][a-z0-9,._-]*", value):
+                    continue  # a placeholder (N, PATH, $VAR, I/N) or a path
+                if isinstance(option.type, click.Choice) and value not in option.type.choices:
+                    problems.append(f"{where} {value}: not one of {', '.join(option.type.choices)}")
+                elif flag in valid_lists and not set(value.split(",")) <= valid_lists[flag]:
+                    problems.append(f"{where} {value}: valid names are {', '.join(sorted(valid_lists[flag]))}")
+    assert not problems, "\n".join(problems)
+
+
+def test_the_capture_options_table_is_complete():
+    """docs/capture.md's option table lists exactly the options of ``surfacenet capture``."""
+    text = (ROOT / "docs" / "capture.md").read_text(encoding="utf-8")
+    section = text.split("\n## Options\n", 1)[1].split("\n## ", 1)[0]
+    rows = [line.split("|")[1] for line in section.splitlines() if line.startswith("| `-")]
+    documented = {flag for cell in rows for flag in re.findall(r"(?<![\w-])--?[a-z][a-z-]*", cell)}
+    actual = set(_options(_command("capture"))) - {"-h", "--help"}
+    assert documented == actual, (sorted(actual - documented), sorted(documented - actual))
 
 
 @pytest.mark.parametrize("page, limit", [("README.md", 250), ("models/surfacenet-compact.md", 150)])
