@@ -6,7 +6,8 @@
 # ALPHA (default 0.015, the shipped model's) weights the adversarial rows; ALPHA=0.2 is the paper's.
 # SEED (default 0) seeds initialisation and data; ROWS picks rows; OUT is the runs folder.
 # The architecture and losses are pinned (the compact generator as in the paper, with ASPP image
-# pooling, every map weighing 1, no rendering loss), so that preset changes do not move the table.
+# pooling, every map weighing 1, no rendering loss, one crop size, the adversarial part on every
+# step), so that preset changes do not move the table.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 STEPS=${STEPS:-800}
@@ -17,7 +18,8 @@ BIN=.venv/bin
 common=(--preset compact-cpu --steps "$STEPS" --seed "$SEED" -q --threads 1
         --set generator.aspp_image_pooling=true --set 'loss.map_weights={"diffuse": 1, "normal": 1, "roughness": 1, "specular": 1}'
         --set discriminator.base=32 --set loss.rendering_weight=0 --set ema_decay=0
-        --set crop_size=128 --set validation.every=0 --set loss.adversarial_start=0
+        --set crop_size=128 --set crop_schedule=[] --set loss.adversarial_every=1
+        --set validation.every=0 --set loss.adversarial_start=0
         --set schedule.warmup_steps=50 --set loss.alpha="$ALPHA" --set data.num_workers=0)
 declare -A variants=(
   [L1]="--set loss.beta=0 --set loss.adversarial=false"
