@@ -174,7 +174,8 @@ def capture(paths, output_dir, recursive, maps, workflow, materials, fmt, model,
         tile_settings(generator, tile, overlap)
     except InputError as exc:
         raise click.BadParameter(str(exc), param_hint="--overlap") from None
-    if output_dir is not None and entries:
+    # Only when some input exists: a run whose every path is missing leaves no empty folder behind.
+    if output_dir is not None and any(entry.path is not None for entry in entries):
         try:
             output_dir.mkdir(parents=True, exist_ok=True)
         except OSError as exc:

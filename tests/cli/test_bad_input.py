@@ -76,6 +76,17 @@ def test_missing_path_and_folder_without_images(tmp_path, model):
     assert all_files(empty) == ["notes.txt", "sub"]
 
 
+def test_missing_photos_create_no_output_folder(tmp_path, model):
+    out = tmp_path / "out"
+    assert_one_line_failure(invoke(str(tmp_path / "nope.jpg"), "-o", str(out), "--model", str(model)), "no such file")
+    assert not out.exists()
+    # One photo that exists is enough for the folder to be made (and the missing one still fails).
+    photo = random_photo(tmp_path / "a.png", 32, 32)
+    result = invoke(str(photo), str(tmp_path / "nope.jpg"), "-o", str(out), "--model", str(model))
+    assert result.exit_code == 1, result.stderr
+    assert (out / "a_diffuse.png").is_file()
+
+
 def test_tiny_image_is_refused(tmp_path, model):
     tiny = write_photo(tmp_path / "one.png", np.full((1, 1, 3), 128, np.uint8))
     assert_one_line_failure(invoke(str(tiny), "--model", str(model)), str(tiny), "too small")
