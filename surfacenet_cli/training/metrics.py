@@ -180,6 +180,24 @@ def trivial_baseline(photo: torch.Tensor) -> torch.Tensor:
     return out
 
 
+def normal_correlation(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Per item, the mean over x and y of the Pearson correlation of the predicted and true
+    normal components over the pixels (``scripts/normal_signal.py``'s ``correlation``).
+
+    A model that has learned relief scores well above 0; flat predictions score 0 (a component
+    with no variance counts as 0, as in the script). Shape: ``(B, 10, H, W)`` twice -> ``(B,)``.
+    """
+    _check_pair(pred, target)
+    sl = CHANNEL_SLICES["normal"]
+    p = pred[:, sl][:, :2].double().flatten(2)
+    t = target[:, sl][:, :2].double().flatten(2)
+    p, t = p - p.mean(-1, keepdim=True), t - t.mean(-1, keepdim=True)
+    sp, st = p.pow(2).mean(-1).sqrt(), t.pow(2).mean(-1).sqrt()
+    corr = (p * t).mean(-1) / (sp * st).clamp_min(1e-300)
+    corr = torch.where((sp > 1e-6) & (st > 1e-6), corr, torch.zeros_like(corr))
+    return corr.mean(-1).float()
+
+
 def svbrdf_metrics(
     pred: torch.Tensor,
     target: torch.Tensor,

@@ -91,12 +91,13 @@ def build_validation_set(split: Mapping[str, Any] | None, root: Path, *, dataset
 @torch.no_grad()
 def evaluate_generator(generator: nn.Module, vset: ValidationSet, *, device: torch.device, precision: str,
                        batch_size: int = 4) -> dict[str, Any]:
-    """Mean paper metrics (:func:`metrics.svbrdf_metrics`) per lighting, per group and over all items.
+    """Mean paper metrics (:func:`metrics.svbrdf_metrics`) and the normal correlation
+    (:func:`metrics.normal_correlation`, ``normal_corr``) per lighting, per group and over all items.
 
     Returns ``{lighting: {"all": {metric: mean}, "<group>": {...}}, ..., "score": s}`` where ``s`` is
     the mean over lightings of the all-items rendering RMSE (lower is better; ``best.pt`` follows it).
     """
-    from .metrics import svbrdf_metrics
+    from .metrics import normal_correlation, svbrdf_metrics
 
     preds = []
     for i in range(0, len(vset.names), batch_size):
@@ -105,6 +106,7 @@ def evaluate_generator(generator: nn.Module, vset: ValidationSet, *, device: tor
             preds.append(generator(x).float())
     pred = torch.cat(preds)
     per_item = svbrdf_metrics(pred, vset.svbrdf)
+    per_item["normal_corr"] = normal_correlation(pred, vset.svbrdf)
     out: dict[str, Any] = {}
     for lighting in dict.fromkeys(vset.lightings):
         table = {}

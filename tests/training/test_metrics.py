@@ -190,3 +190,28 @@ def test_real_photos_script_statistics():
     grey = module.map_stats(np.full((4, 4, 3), 0.3), {"roughness": rough[:4, :4], "diffuse": diffuse[:4, :4],
                                                        "specular": specular[:4, :4]})
     assert grey["chroma"] == 1.0  # a grey photo has no colour to lose
+
+
+def test_normal_correlation_matches_the_normal_signal_script_and_scores_flat_as_zero():
+    import importlib.util
+
+
+    spec = importlib.util.spec_from_file_location(
+        "normal_signal", Path(__file__).resolve().parents[2] / "scripts" / "normal_signal.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    g = torch.Generator().manual_seed(5)
+    target = torch.rand(3, 10, 16, 16, generator=g)
+    n = torch.randn(3, 3, 16, 16, generator=g) * 0.3
+    n[:, 2] = 1.0
+    target[:, 3:6] = n / n.norm(dim=1, keepdim=True)
+    pred = target.clone()
+    noisy = target[:, 3:6] + 0.2 * torch.randn(3, 3, 16, 16, generator=g)
+    pred[:, 3:6] = noisy / noisy.norm(dim=1, keepdim=True)
+    pred[2, 3:6] = torch.tensor([0.0, 0.0, 1.0]).view(3, 1, 1)  # flat
+    got = metrics.normal_correlation(pred, target)
+    for i in range(3):
+        expected = script.normal_signal(pred[i, 3:6].permute(1, 2, 0).numpy(), target[i, 3:6].permute(1, 2, 0).numpy())
+        assert float(got[i]) == pytest.approx(expected["correlation"], abs=1e-6)
+    assert float(got[2]) == 0.0 and float(got[0]) > 0.5
+    assert float(metrics.normal_correlation(target, target).min()) == pytest.approx(1.0, abs=1e-6)
