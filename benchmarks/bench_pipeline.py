@@ -113,12 +113,13 @@ def _extract(rev: str, dest: Path) -> Path:
     return dest / "tree"
 
 
-def _run(label: str, code_root: Path, preset: str, args: argparse.Namespace) -> dict:
+def _run(label: str, code_root: Path, preset: str, args: argparse.Namespace,
+         extra: list[str] | None = None) -> dict:
     env = {**os.environ, "PYTHONPATH": str(code_root)}
     cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", "--preset", preset,
            "--steps", str(args.steps), "--warmup", str(args.warmup),
            "--phases", ",".join(str(f) for f in args.phases)]
-    for item in args.set:
+    for item in [*args.set, *(extra or [])]:
         cmd += ["--set", item]
     print(f"  running {label} ...", file=sys.stderr, flush=True)
     t0 = time.perf_counter()
@@ -198,6 +199,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="schedule fractions sampled (default: the middle of each third)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="config override for every recipe (e.g. data.num_workers=0)")
+    parser.add_argument("--variant", action="append", default=[], metavar="NAME:KEY=VALUE[;KEY=VALUE]",
+                        help="the first preset with these overrides, as one more recipe (repeatable)")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     args.phases = [float(f) for f in str(args.phases).split(",") if f]
@@ -215,6 +218,10 @@ def main(argv: list[str] | None = None) -> int:
             results.append(_run(baseline_label, root, preset or "compact-cpu", args))
         for preset in presets:
             results.append(_run(f"{preset} @ this checkout", REPO, preset, args))
+        for variant in args.variant:
+            name, _, sets = variant.partition(":")
+            results.append(_run(f"{presets[0]} + {name}", REPO, presets[0], args,
+                                [item for item in sets.split(";") if item]))
     print(f"\nTraining loop throughput: {args.steps} timed steps after {args.warmup} warm-up at schedule "
           f"fractions {', '.join(f'{f:g}' for f in args.phases)}; adversarial term on; validation and "
           "checkpoints off.\n")

@@ -1,0 +1,90 @@
+"""Learning curves of training runs: validation metrics against samples seen, as a PNG and a table.
+
+Reads each run's ``metrics.jsonl`` (the validation records ``surfacenet train`` writes every
+``validation.every`` steps) and plots, against synthetic samples seen in that run (step × batch
+size), the flash and natural-light validation normal correlation and rendering RMSE. Used to pick
+a training recipe by curves at equal budget (docs/training-log.md).
+
+    python scripts/learning_curves.py runs/curves/a runs/curves/b --labels A,B -o docs/images/curves.png
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+PANELS = (("flash", "normal_corr", "normal correlation (flash)"),
+          ("flash", "rendering", "rendering RMSE (flash)"),
+          ("natural", "normal_corr", "normal correlation (natural)"),
+          ("natural", "rendering", "rendering RMSE (natural)"))
+
+
+def read_curve(run: Path) -> list[dict]:
+    """``[{"samples", "step", "seconds", "flash": {...}, "natural": {...}}, ...]`` of one run."""
+    config = json.loads((run / "config.json").read_text())
+    batch = int(config["batch_size"])
+    points = []
+    start = None
+    seconds = 0.0
+    for line in (run / "metrics.jsonl").read_text().splitlines():
+        record = json.loads(line)
+        start = record["step"] - 1 if start is None else start
+        seconds += float(record.get("seconds", 0.0))
+        validation = record.get("validation")
+        if validation:
+            points.append({"samples": (record["step"] - start) * batch, "step": record["step"],
+                           "seconds": seconds,
+                           **{light: validation[light]["all"] for light in ("flash", "natural") if light in validation}})
+    return points
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("runs", nargs="+", type=Path, help="run folders (with metrics.jsonl and config.json)")
+    parser.add_argument("--labels", default=None, help="comma-separated names, one per run")
+    parser.add_argument("-o", "--out", type=Path, default=None, help="PNG to write")
+    args = parser.parse_args(argv)
+    labels = args.labels.split(",") if args.labels else [run.name for run in args.runs]
+    if len(labels) != len(args.runs):
+        parser.error("--labels needs one name per run")
+    curves = {}
+    for label, run in zip(labels, args.runs, strict=True):
+        try:
+            curves[label] = read_curve(run)
+        except (OSError, json.JSONDecodeError, KeyError) as exc:
+            print(f"error: {run}: cannot read its metrics ({exc})", file=sys.stderr)
+            return 1
+    print("| run | samples | step | flash normal corr | flash rendering | natural normal corr | natural rendering |")
+    print("|---|---|---|---|---|---|---|")
+    for label, points in curves.items():
+        for p in points:
+            cells = [f"{p.get(light, {}).get(key, float('nan')):.4f}" for light, key, _ in PANELS]
+            print(f"| {label} | {p['samples']:,} | {p['step']} | {cells[0]} | {cells[1]} | {cells[2]} | {cells[3]} |")
+    if args.out is not None:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, axes = plt.subplots(2, 2, figsize=(10, 7), constrained_layout=True)
+        for ax, (light, key, title) in zip(axes.flat, PANELS, strict=True):
+            for label, points in curves.items():
+                xs = [p["samples"] for p in points if light in p]
+                ys = [p[light][key] for p in points if light in p]
+                ax.plot(xs, ys, marker="o", label=label)
+            ax.set_title(title)
+            ax.set_xlabel("samples seen in the run")
+            ax.grid(alpha=0.3)
+        axes.flat[0].legend()
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = args.out.with_name(f".{args.out.name}.tmp.png")
+        fig.savefig(tmp, dpi=90)
+        tmp.replace(args.out)
+        print(f"\nwrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

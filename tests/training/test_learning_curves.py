@@ -1,0 +1,50 @@
+"""scripts/learning_curves.py: validation points against samples seen, table and PNG."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("matplotlib")
+
+SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "learning_curves.py"
+
+
+def load_script():
+    spec = importlib.util.spec_from_file_location("learning_curves", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def write_run(folder: Path, first_step: int, batch: int) -> None:
+    folder.mkdir(parents=True)
+    (folder / "config.json").write_text(json.dumps({"batch_size": batch}))
+    lines = []
+    for step in range(first_step, first_step + 6):
+        record = {"step": step, "seconds": 0.5}
+        if step % 3 == 0:
+            record["validation"] = {light: {"all": {"normal_corr": step / 100, "rendering": 1 / step}}
+                                    for light in ("flash", "natural")}
+        lines.append(json.dumps(record))
+    (folder / "metrics.jsonl").write_text("\n".join(lines) + "\n")
+
+
+def test_curves_count_samples_from_the_run_s_first_step_and_plot(tmp_path, capsys):
+    script = load_script()
+    write_run(tmp_path / "a", first_step=1, batch=6)      # a run from scratch
+    write_run(tmp_path / "b", first_step=4601, batch=4)   # a run continued from step 4,600
+    points = script.read_curve(tmp_path / "b")
+    assert [p["step"] for p in points] == [4602, 4605]
+    assert [p["samples"] for p in points] == [2 * 4, 5 * 4]
+    assert points[0]["flash"]["normal_corr"] == pytest.approx(46.02)
+    assert points[1]["seconds"] == pytest.approx(5 * 0.5)
+    out = tmp_path / "curves.png"
+    assert script.main([str(tmp_path / "a"), str(tmp_path / "b"), "--labels", "A,B", "-o", str(out)]) == 0
+    assert out.stat().st_size > 10_000 and out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    table = capsys.readouterr().out
+    assert "| A | 18 | 3 |" in table and "| B | 20 | 4605 |" in table
+    assert script.main([str(tmp_path / "missing")]) == 1
