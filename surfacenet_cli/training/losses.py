@@ -26,7 +26,6 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
-from pytorch_msssim.ssim import _fspecial_gauss_1d, _ssim
 
 from ..conventions import CHANNEL_SLICES, MAP_NAMES, TOTAL_CHANNELS
 
@@ -67,6 +66,10 @@ def encode_unit(maps: torch.Tensor) -> torch.Tensor:
 MS_SSIM_WEIGHTS = (0.0448, 0.2856, 0.3001, 0.2363, 0.1333)
 _WINDOW = 11
 _SIGMA = 1.5
+# SSIM's stabilising constants (K1 = 0.01, K2 = 0.03) for data range 1.
+_C1 = 0.01**2
+_C2 = 0.03**2
+_CL = torch.channels_last
 
 
 def _scales(side: int) -> tuple[int, int]:
@@ -78,33 +81,174 @@ def _scales(side: int) -> tuple[int, int]:
     return levels, window
 
 
+def _gaussian(size: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """``(size,)`` normalised Gaussian, σ = 1.5, built in float32 like pytorch-msssim's window."""
+    coords = torch.arange(size, dtype=torch.float32) - size // 2
+    g = torch.exp(-(coords**2) / (2 * _SIGMA**2))
+    return (g / g.sum()).to(device=device, dtype=dtype)
+
+
+def _pool_padding(t: torch.Tensor) -> list[int]:
+    """MS-SSIM's downsampling pads odd sides by one (pytorch-msssim, ``count_include_pad``)."""
+    return [s % 2 for s in t.shape[2:]]
+
+
+def _pool_adjoint(grad: torch.Tensor, size: Sequence[int]) -> torch.Tensor:
+    """Adjoint of the 2x2 average pooling with :func:`_pool_padding`: ``(k, P, h, w)``
+    channels-last -> ``(k, P, *size)`` (a channels-last view), every pixel ``grad / 4`` of the
+    pooled pixel it fell in (padding counted in the divisor, as in the forward).
+
+    One broadcasting write, where ``avg_pool2d_backward`` zero-fills and then scatters.
+    """
+    k, p, h, w = grad.shape
+    full = torch.empty((k, p, 2 * h, 2 * w), dtype=grad.dtype, device=grad.device, memory_format=_CL)
+    cells = full.permute(0, 2, 3, 1).view(k, h, 2, w, 2, p)
+    torch.mul(grad.permute(0, 2, 3, 1)[:, :, None, :, None].expand(cells.shape), 0.25, out=cells)
+    top, left = (s % 2 for s in size)
+    return full[:, :, top:top + size[0], left:left + size[1]]
+
+
+def _blur(t: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+    """Separable 'valid' correlation of every plane with ``g``: ``(k, P, h, w)`` channels-last
+    -> ``(k, P, h - n + 1, w - n + 1)`` channels-last, ``n = len(g)``.
+
+    Channels-last because oneDNN's depthwise kernel vectorises over channels there: measured
+    about 2.2x faster than the same grouped convolution on contiguous tensors, and 'valid'
+    because its padded variant is about 2x slower again (the adjoint pads by hand instead).
+    """
+    k, n = t.shape[1], g.numel()
+    w = g.view(1, 1, 1, n).expand(k, 1, 1, n)
+    return F.conv2d(F.conv2d(t, w, groups=k), w.transpose(2, 3), groups=k)
+
+
+class _MSSSIMLevels(torch.autograd.Function):
+    """Per-level SSIM terms of MS-SSIM with an analytic backward.
+
+    Forward: ``x, y`` ``(B, C, H, W)``, window ``g`` ``(n,)``, ``levels`` -> ``(levels, B·C)``:
+    the mean contrast-structure term ``cs`` at every level but the last and the mean SSIM
+    ``l·cs`` at the last; the images are average-pooled by 2 between levels.
+
+    With ``G`` the separable Gaussian ('valid'), ``μ = G∗x``, ``ν = G∗y``,
+    ``A = G∗(x² + y² + C2)`` and ``Q = G∗(2xy + C2)`` (the constants ride along through the
+    filter, whose weights sum to 1), ``cs = (Q − 2μν) / (A − μ² − ν²)`` and
+    ``l = (2μν + C1) / (μ² + ν² + C1)``. SSIM uses σx² + σy², never either alone, so four
+    filtered statistics suffice, and the gradient of a level's mean ``m̄ = mean(m)`` is
+
+        ∂m̄/∂x = Gᵀ∗(∂m/∂μ) + 2x·Gᵀ∗(∂m/∂A) + 2y·Gᵀ∗(∂m/∂Q)    (y: swap x↔y, μ↔ν)
+
+    (``/N`` pixels folded in): the backward filters three maps (four when ``y`` needs a
+    gradient too) once with the adjoint ``Gᵀ``, instead of autograd's grouped-convolution
+    backward through every statistic and ~20 elementwise backward nodes per level. Tensors are
+    ``(k, B·C, h, w)`` channels-last (see :func:`_blur`), so each statistic is one contiguous block.
+    """
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, y: torch.Tensor, g: torch.Tensor, levels: int) -> torch.Tensor:
+        b, c, h, w = x.shape
+        p = b * c
+        pair = torch.empty((2, p, h, w), dtype=x.dtype, device=x.device, memory_format=_CL)
+        pair[0].copy_(x.reshape(p, h, w))
+        pair[1].copy_(y.reshape(p, h, w))
+        c1, c2 = (torch.tensor(v, dtype=x.dtype, device=x.device) for v in (_C1, _C2))
+        values = x.new_empty((levels, p))
+        saved: list[torch.Tensor] = []
+        for level in range(levels):
+            # Each pair of quantities below comes from the same sequence of operations with the
+            # operands swapped (x·x + y·y vs x·y + y·x, ...), so that x == y gives bitwise equal
+            # numerator and denominator: cs = l = 1 exactly, as in pytorch-msssim.
+            second = torch.empty_like(pair)
+            torch.addcmul(c2, pair[0], pair[0], out=second[0]).addcmul_(pair[1], pair[1])
+            torch.addcmul(c2, pair[0], pair[1], out=second[1]).addcmul_(pair[1], pair[0])
+            mu = _blur(pair, g)
+            mx, my = mu[0], mu[1]
+            stats = _blur(second, g)
+            den = stats[0].addcmul_(mx, mx, value=-1).addcmul_(my, my, value=-1)
+            cs = stats[1].addcmul_(mx, my, value=-1).addcmul_(my, mx, value=-1).div_(den)
+            saved += [pair, mu, cs, den]
+            if level < levels - 1:
+                values[level] = cs.mean((1, 2))
+                pair = F.avg_pool2d(pair, kernel_size=2, padding=_pool_padding(pair))
+            else:
+                lum_den = torch.addcmul(c1, mx, mx).addcmul_(my, my)
+                lum = torch.addcmul(c1, mx, my).addcmul_(my, mx).div_(lum_den)
+                values[level] = torch.mul(lum, cs).mean((1, 2))
+                saved += [lum, lum_den]
+        ctx.save_for_backward(g, *saved)
+        ctx.levels, ctx.shape = levels, (b, c, h, w)
+        return values
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None, None, None]:
+        g, *saved = ctx.saved_tensors
+        b, c, h, w = ctx.shape
+        p, n = b * c, g.numel()
+        want = [i for i in (0, 1) if ctx.needs_input_grad[i]]  # 0: x, 1: y
+        if not want:
+            return None, None, None, None
+        lum, lum_den = saved[-2:]
+        upstream = None  # gradient w.r.t. the wanted images at the next (coarser) level
+        for level in reversed(range(ctx.levels)):
+            pair, mu, cs, den = saved[4 * level:4 * level + 4]
+            hv, wv = cs.shape[1:]
+            # The maps Gᵀ filters go straight into the interior of a zero-bordered buffer, so that
+            # a 'valid' correlation with the flipped window is the adjoint ('full' convolution).
+            buf = torch.empty((2 + len(want), p, hv + 2 * (n - 1), wv + 2 * (n - 1)), dtype=cs.dtype,
+                              device=cs.device, memory_format=_CL)
+            if n > 1:
+                for border in (buf[:, :, :n - 1], buf[:, :, -(n - 1):], buf[:, :, :, :n - 1], buf[:, :, :, -(n - 1):]):
+                    border.zero_()
+            inner = buf[:, :, n - 1:n - 1 + hv, n - 1:n - 1 + wv]
+            # 2·dL/d(level mean)/N: the factor 2 of ∂A/∂x and ∂Q/∂x, and the mean, folded in here.
+            scale = (grad[level] * (2 / (hv * wv))).view(p, 1, 1)
+            d_q, d_a = inner[0], inner[1]
+            last = level == ctx.levels - 1
+            if last:
+                scale = scale * lum
+            torch.div(scale, den, out=d_q)                     # 2·∂m/∂Q
+            torch.mul(cs, d_q, out=d_a)                        # −2·∂m/∂A
+            for slot, i in enumerate(want):
+                d = inner[2 + slot]                            # ∂m/∂μ (x) or ∂m/∂ν (y)
+                torch.mul(mu[i], d_a, out=d).addcmul_(mu[1 - i], d_q, value=-1)
+                if last:  # + cs·∂l/∂μ = 2·cs·(ν − μ·l) / (μ² + ν² + C1)
+                    q = torch.div(cs, lum_den).mul_(grad[level].view(p, 1, 1) * (2 / (hv * wv)))
+                    d.addcmul_(torch.addcmul(mu[1 - i], mu[i], lum, value=-1), q)
+            filtered = _blur(buf, g.flip(0))
+            if upstream is None:
+                out = torch.zeros_like(pair[:len(want)])
+            else:
+                out = _pool_adjoint(upstream, pair.shape[2:])
+            for slot, i in enumerate(want):
+                out[slot].add_(filtered[2 + slot]).addcmul_(pair[i], filtered[1], value=-1)
+                out[slot].addcmul_(pair[1 - i], filtered[0])
+            upstream = out
+        grads: list[torch.Tensor | None] = [None, None]
+        for slot, i in enumerate(want):
+            grads[i] = upstream[slot].reshape(b, c, h, w).contiguous()
+        return grads[0], grads[1], None, None
+
+
 def ms_ssim_per_channel(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """MS-SSIM of every channel of ``x`` vs ``y`` (images in [0, 1]).
 
     Shape: ``(B, C, H, W)`` twice -> ``(B, C)``.
 
-    Uses pytorch-msssim's SSIM kernel (``_ssim``: Gaussian window σ = 1.5, K = (0.01, 0.03)) and
-    its multi-scale product ``Π_j cs_j^{w_j} · ssim_M^{w_M}`` (negative terms clipped to 0), one
-    grouped pass over all channels. 5 scales with an 11-tap window when the smaller side is at
-    least 176 px (equal to ``pytorch_msssim.ms_ssim`` there); smaller crops keep the window and
+    pytorch-msssim's definition (Gaussian window σ = 1.5, K = (0.01, 0.03), 'valid' filtering,
+    average pooling by 2 between scales, ``Π_j cs_j^{w_j} · ssim_M^{w_M}`` with negative terms
+    clipped to 0), computed by :class:`_MSSSIMLevels` with an analytic backward, all channels in
+    one pass. 5 scales with an 11-tap window when the smaller side is at least 176 px (equal to
+    ``pytorch_msssim.ms_ssim`` there, to float32 rounding); smaller crops keep the window and
     drop the coarsest scales (weights renormalised), and crops under 11 px use one scale with a
     window of the crop size.
     """
+    if x.shape != y.shape or x.ndim != 4:
+        raise ValueError(f"expected two equal (B, C, H, W) shapes, got {tuple(x.shape)} and {tuple(y.shape)}")
     levels, window = _scales(min(x.shape[-2:]))
     weights = torch.tensor(MS_SSIM_WEIGHTS[:levels], dtype=x.dtype, device=x.device)
     if levels < len(MS_SSIM_WEIGHTS):
         weights = weights / weights.sum()
-    win = _fspecial_gauss_1d(window, _SIGMA).repeat(x.shape[1], 1, 1, 1)
-    terms = []
-    for level in range(levels):
-        sim, cs = _ssim(x, y, data_range=1.0, win=win, size_average=False, K=(0.01, 0.03))
-        if level < levels - 1:
-            terms.append(torch.relu(cs))
-            padding = [s % 2 for s in x.shape[2:]]
-            x = F.avg_pool2d(x, kernel_size=2, padding=padding)
-            y = F.avg_pool2d(y, kernel_size=2, padding=padding)
-    terms.append(torch.relu(sim))
-    return torch.prod(torch.stack(terms) ** weights.view(-1, 1, 1), dim=0)
+    g = _gaussian(window, x.dtype, x.device)
+    terms = torch.relu(_MSSSIMLevels.apply(x, y, g, levels))
+    return torch.prod(terms ** weights.view(-1, 1), dim=0).view(x.shape[:2])
 
 
 def ms_ssim_map(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:

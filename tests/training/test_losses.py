@@ -69,14 +69,15 @@ def test_ms_ssim_matches_pytorch_msssim_per_map(size):
     target = _maps(1, size, seed=3)
     pred = (target + 0.15 * torch.randn(target.shape, generator=torch.Generator().manual_seed(4))).clamp(0, 1)
     ours = ms_ssim_per_channel(pred, target)
+    # Two float32 roundings of the same formula (each ~5e-6 from float64; tests/training/test_ms_ssim.py).
     for name, sl in CHANNEL_SLICES.items():
         if name == "normal":
             continue  # compared in its (n + 1) / 2 encoding inside supervised_loss
         ref = pytorch_msssim.ms_ssim(pred[:, sl], target[:, sl], data_range=1.0).item()
-        assert ours[:, sl].mean().item() == pytest.approx(ref, abs=1e-5)
+        assert ours[:, sl].mean().item() == pytest.approx(ref, abs=3e-5)
     _, parts = supervised_loss(pred, target)
     ref = pytorch_msssim.ms_ssim((pred[:, 3:6] + 1) / 2, (target[:, 3:6] + 1) / 2, data_range=1.0).item()
-    assert parts["msssim/normal"].item() == pytest.approx(ref, abs=1e-5)
+    assert parts["msssim/normal"].item() == pytest.approx(ref, abs=3e-5)
 
 
 @pytest.mark.parametrize("size", [96, 40, 16, 8])
