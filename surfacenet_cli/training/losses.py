@@ -93,32 +93,52 @@ def _pool_padding(t: torch.Tensor) -> list[int]:
     return [s % 2 for s in t.shape[2:]]
 
 
-def _pool_adjoint(grad: torch.Tensor, size: Sequence[int]) -> torch.Tensor:
-    """Adjoint of the 2x2 average pooling with :func:`_pool_padding`: ``(k, P, h, w)``
-    channels-last -> ``(k, P, *size)`` (a channels-last view), every pixel ``grad / 4`` of the
-    pooled pixel it fell in (padding counted in the divisor, as in the forward).
+def _add_pool_adjoint(out: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
+    """``out += Pᵀ grad`` in place, ``P`` the 2x2 average pooling with :func:`_pool_padding`.
 
-    One broadcasting write, where ``avg_pool2d_backward`` zero-fills and then scatters.
+    ``out`` ``(1, K, h, w)`` and ``grad`` ``(1, K, ⌈h/2⌉, ⌈w/2⌉)``, both channels-last: every pixel
+    gets ``grad / 4`` of the pooled pixel it fell in (padding counted in the divisor, as in the
+    forward). Even sides: one broadcasting in-place add, where ``avg_pool2d_backward`` would
+    allocate, zero-fill and scatter.
     """
-    k, p, h, w = grad.shape
-    full = torch.empty((k, p, 2 * h, 2 * w), dtype=grad.dtype, device=grad.device, memory_format=_CL)
-    cells = full.permute(0, 2, 3, 1).view(k, h, 2, w, 2, p)
-    torch.mul(grad.permute(0, 2, 3, 1)[:, :, None, :, None].expand(cells.shape), 0.25, out=cells)
-    top, left = (s % 2 for s in size)
-    return full[:, :, top:top + size[0], left:left + size[1]]
+    _, k, h, w = out.shape
+    _, _, hp, wp = grad.shape
+    src = grad.permute(0, 2, 3, 1)[:, :, None, :, None]  # (1, hp, 1, wp, 1, K)
+    if h % 2 == 0 and w % 2 == 0:
+        out.permute(0, 2, 3, 1).view(1, hp, 2, wp, 2, k).add_(src, alpha=0.25)
+        return out
+    full = torch.empty((1, k, 2 * hp, 2 * wp), dtype=out.dtype, device=out.device, memory_format=_CL)
+    torch.mul(src.expand(1, hp, 2, wp, 2, k), 0.25, out=full.permute(0, 2, 3, 1).view(1, hp, 2, wp, 2, k))
+    top, left = h % 2, w % 2
+    return out.add_(full[:, :, top:top + h, left:left + w])
 
 
 def _blur(t: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
-    """Separable 'valid' correlation of every plane with ``g``: ``(k, P, h, w)`` channels-last
-    -> ``(k, P, h - n + 1, w - n + 1)`` channels-last, ``n = len(g)``.
+    """Separable 'valid' correlation of every channel with ``g``: ``(1, K, h, w)`` channels-last
+    -> ``(1, K, h - n + 1, w - n + 1)`` channels-last, ``n = len(g)``.
 
     Channels-last because oneDNN's depthwise kernel vectorises over channels there: measured
     about 2.2x faster than the same grouped convolution on contiguous tensors, and 'valid'
     because its padded variant is about 2x slower again (the adjoint pads by hand instead).
+    One statistic per call, not a stack of them: tensors over ~30 MB come from fresh pages
+    every call (glibc's mmap threshold), and the page faults made stacked calls ~2x slower.
     """
     k, n = t.shape[1], g.numel()
     w = g.view(1, 1, 1, n).expand(k, 1, 1, n)
     return F.conv2d(F.conv2d(t, w, groups=k), w.transpose(2, 3), groups=k)
+
+
+def _padded(shape: Sequence[int], border: int, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """A channels-last ``(1, K, h + 2·border, w + 2·border)`` buffer with zero borders, and its
+    ``(1, K, h, w)`` interior (to be written): a 'valid' correlation of the buffer with the
+    flipped window is then the adjoint of :func:`_blur`."""
+    _, k, h, w = shape
+    buf = torch.empty((1, k, h + 2 * border, w + 2 * border), dtype=like.dtype, device=like.device,
+                      memory_format=_CL)
+    if border:
+        for edge in (buf[:, :, :border], buf[:, :, -border:], buf[:, :, :, :border], buf[:, :, :, -border:]):
+            edge.zero_()
+    return buf, buf[:, :, border:border + h, border:border + w]
 
 
 class _MSSSIMLevels(torch.autograd.Function):
@@ -138,40 +158,36 @@ class _MSSSIMLevels(torch.autograd.Function):
 
     (``/N`` pixels folded in): the backward filters three maps (four when ``y`` needs a
     gradient too) once with the adjoint ``Gᵀ``, instead of autograd's grouped-convolution
-    backward through every statistic and ~20 elementwise backward nodes per level. Tensors are
-    ``(k, B·C, h, w)`` channels-last (see :func:`_blur`), so each statistic is one contiguous block.
+    backward through every statistic and ~20 elementwise backward nodes per level. All images
+    are ``(1, B·C, h, w)`` channels-last (see :func:`_blur`).
     """
 
     @staticmethod
     def forward(ctx, x: torch.Tensor, y: torch.Tensor, g: torch.Tensor, levels: int) -> torch.Tensor:
         b, c, h, w = x.shape
         p = b * c
-        pair = torch.empty((2, p, h, w), dtype=x.dtype, device=x.device, memory_format=_CL)
-        pair[0].copy_(x.reshape(p, h, w))
-        pair[1].copy_(y.reshape(p, h, w))
+        imgs = [t.reshape(1, p, h, w).contiguous(memory_format=_CL) for t in (x, y)]
         c1, c2 = (torch.tensor(v, dtype=x.dtype, device=x.device) for v in (_C1, _C2))
         values = x.new_empty((levels, p))
         saved: list[torch.Tensor] = []
         for level in range(levels):
+            xl, yl = imgs
+            mx, my = _blur(xl, g), _blur(yl, g)
             # Each pair of quantities below comes from the same sequence of operations with the
             # operands swapped (x·x + y·y vs x·y + y·x, ...), so that x == y gives bitwise equal
             # numerator and denominator: cs = l = 1 exactly, as in pytorch-msssim.
-            second = torch.empty_like(pair)
-            torch.addcmul(c2, pair[0], pair[0], out=second[0]).addcmul_(pair[1], pair[1])
-            torch.addcmul(c2, pair[0], pair[1], out=second[1]).addcmul_(pair[1], pair[0])
-            mu = _blur(pair, g)
-            mx, my = mu[0], mu[1]
-            stats = _blur(second, g)
-            den = stats[0].addcmul_(mx, mx, value=-1).addcmul_(my, my, value=-1)
-            cs = stats[1].addcmul_(mx, my, value=-1).addcmul_(my, mx, value=-1).div_(den)
-            saved += [pair, mu, cs, den]
+            den = _blur(torch.addcmul(c2, xl, xl).addcmul_(yl, yl), g)
+            den.addcmul_(mx, mx, value=-1).addcmul_(my, my, value=-1)
+            cs = _blur(torch.addcmul(c2, xl, yl).addcmul_(yl, xl), g)
+            cs.addcmul_(mx, my, value=-1).addcmul_(my, mx, value=-1).div_(den)
+            saved += [xl, yl, mx, my, cs, den]
             if level < levels - 1:
-                values[level] = cs.mean((1, 2))
-                pair = F.avg_pool2d(pair, kernel_size=2, padding=_pool_padding(pair))
+                values[level] = cs.mean((2, 3)).view(p)
+                imgs = [F.avg_pool2d(t, kernel_size=2, padding=_pool_padding(t)) for t in imgs]
             else:
                 lum_den = torch.addcmul(c1, mx, mx).addcmul_(my, my)
                 lum = torch.addcmul(c1, mx, my).addcmul_(my, mx).div_(lum_den)
-                values[level] = torch.mul(lum, cs).mean((1, 2))
+                values[level] = torch.mul(lum, cs).mean((2, 3)).view(p)
                 saved += [lum, lum_den]
         ctx.save_for_backward(g, *saved)
         ctx.levels, ctx.shape = levels, (b, c, h, w)
@@ -181,50 +197,40 @@ class _MSSSIMLevels(torch.autograd.Function):
     def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None, None, None]:
         g, *saved = ctx.saved_tensors
         b, c, h, w = ctx.shape
-        p, n = b * c, g.numel()
+        p, border, flipped = b * c, g.numel() - 1, g.flip(0)
         want = [i for i in (0, 1) if ctx.needs_input_grad[i]]  # 0: x, 1: y
         if not want:
             return None, None, None, None
         lum, lum_den = saved[-2:]
-        upstream = None  # gradient w.r.t. the wanted images at the next (coarser) level
+        upstream: dict[int, torch.Tensor] = {}  # gradient w.r.t. x / y at the next coarser level
         for level in reversed(range(ctx.levels)):
-            pair, mu, cs, den = saved[4 * level:4 * level + 4]
-            hv, wv = cs.shape[1:]
-            # The maps Gᵀ filters go straight into the interior of a zero-bordered buffer, so that
-            # a 'valid' correlation with the flipped window is the adjoint ('full' convolution).
-            buf = torch.empty((2 + len(want), p, hv + 2 * (n - 1), wv + 2 * (n - 1)), dtype=cs.dtype,
-                              device=cs.device, memory_format=_CL)
-            if n > 1:
-                for border in (buf[:, :, :n - 1], buf[:, :, -(n - 1):], buf[:, :, :, :n - 1], buf[:, :, :, -(n - 1):]):
-                    border.zero_()
-            inner = buf[:, :, n - 1:n - 1 + hv, n - 1:n - 1 + wv]
-            # 2·dL/d(level mean)/N: the factor 2 of ∂A/∂x and ∂Q/∂x, and the mean, folded in here.
-            scale = (grad[level] * (2 / (hv * wv))).view(p, 1, 1)
-            d_q, d_a = inner[0], inner[1]
+            xl, yl, mx, my, cs, den = saved[6 * level:6 * level + 6]
+            imgs, mus = (xl, yl), (mx, my)
             last = level == ctx.levels - 1
+            # 2·dL/d(level mean)/N: the factor 2 of ∂A/∂x and ∂Q/∂x, and the mean, folded in here.
+            scale = (grad[level] * (2 / (cs.shape[2] * cs.shape[3]))).view(1, p, 1, 1)
+            buf_q, d_q = _padded(cs.shape, border, cs)
+            buf_a, d_a = _padded(cs.shape, border, cs)
+            torch.div(scale * lum if last else scale, den, out=d_q)    # 2·∂m/∂Q
+            torch.mul(cs, d_q, out=d_a)                                 # −2·∂m/∂A
             if last:
-                scale = scale * lum
-            torch.div(scale, den, out=d_q)                     # 2·∂m/∂Q
-            torch.mul(cs, d_q, out=d_a)                        # −2·∂m/∂A
-            for slot, i in enumerate(want):
-                d = inner[2 + slot]                            # ∂m/∂μ (x) or ∂m/∂ν (y)
-                torch.mul(mu[i], d_a, out=d).addcmul_(mu[1 - i], d_q, value=-1)
+                lum_part = torch.div(cs, lum_den).mul_(scale)
+            g_q, g_a = _blur(buf_q, flipped), _blur(buf_a, flipped)
+            del buf_q, buf_a
+            for i in want:
+                buf_m, d_m = _padded(cs.shape, border, cs)               # ∂m/∂μ (x) or ∂m/∂ν (y)
+                torch.mul(mus[i], d_a, out=d_m).addcmul_(mus[1 - i], d_q, value=-1)
                 if last:  # + cs·∂l/∂μ = 2·cs·(ν − μ·l) / (μ² + ν² + C1)
-                    q = torch.div(cs, lum_den).mul_(grad[level].view(p, 1, 1) * (2 / (hv * wv)))
-                    d.addcmul_(torch.addcmul(mu[1 - i], mu[i], lum, value=-1), q)
-            filtered = _blur(buf, g.flip(0))
-            if upstream is None:
-                out = torch.zeros_like(pair[:len(want)])
-            else:
-                out = _pool_adjoint(upstream, pair.shape[2:])
-            for slot, i in enumerate(want):
-                out[slot].add_(filtered[2 + slot]).addcmul_(pair[i], filtered[1], value=-1)
-                out[slot].addcmul_(pair[1 - i], filtered[0])
-            upstream = out
-        grads: list[torch.Tensor | None] = [None, None]
-        for slot, i in enumerate(want):
-            grads[i] = upstream[slot].reshape(b, c, h, w).contiguous()
-        return grads[0], grads[1], None, None
+                    d_m.addcmul_(torch.addcmul(mus[1 - i], mus[i], lum, value=-1), lum_part)
+                out = _blur(buf_m, flipped)
+                del buf_m
+                if i in upstream:
+                    _add_pool_adjoint(out, upstream[i])
+                upstream[i] = out.addcmul_(imgs[i], g_a, value=-1).addcmul_(imgs[1 - i], g_q)
+        # Back to the caller's layout in a plain copy (an elementwise op writing the transposed
+        # layout directly was measured 4x slower than this copy).
+        return tuple(upstream[i].reshape(b, c, h, w).contiguous() if i in upstream else None
+                     for i in (0, 1)) + (None, None)
 
 
 def ms_ssim_per_channel(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
