@@ -6,9 +6,11 @@ Paper (Sec. 3.3): ``L = L_sup + α·L_adv`` with
 
 (the authors' code uses α = 0.015; pass ``alpha=`` to change it). Every map is compared in its
 [0, 1] encoding — diffuse, roughness, specular as they are, normals as ``(n + 1) / 2`` — so that
-the four terms share one scale and MS-SSIM's ``data_range`` is 1. MS-SSIM comes from
-``pytorch-msssim`` and is computed per map (its window runs over each channel separately; a map's
-channels are then averaged).
+the four terms share one scale and MS-SSIM's ``data_range`` is 1. MS-SSIM is pytorch-msssim's
+definition, computed per channel (the window runs over each channel separately; a map's channels
+are then averaged) by :func:`ms_ssim_per_channel`, whose hand-written backward makes forward +
+backward ~3x cheaper on CPU than autograd through pytorch-msssim (``benchmarks/bench_losses.py``);
+the same values to float32 rounding.
 
 MS-SSIM crop sizes: standard 5-scale MS-SSIM with an 11-tap Gaussian window needs a smaller side
 of at least 176 px (11 px at the coarsest scale; 256² training crops satisfy it). Smaller crops
@@ -253,7 +255,8 @@ def ms_ssim_per_channel(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     if levels < len(MS_SSIM_WEIGHTS):
         weights = weights / weights.sum()
     g = _gaussian(window, x.dtype, x.device)
-    terms = torch.relu(_MSSSIMLevels.apply(x, y, g, levels))
+    with _fp32(x.device):  # in the inputs' dtype throughout: the in-place steps need one dtype
+        terms = torch.relu(_MSSSIMLevels.apply(x, y, g, levels))
     return torch.prod(terms ** weights.view(-1, 1), dim=0).view(x.shape[:2])
 
 
@@ -286,8 +289,8 @@ def supervised_loss(pred: torch.Tensor, target: torch.Tensor, *, beta: float = B
     with _fp32(pred.device):
         p = encode_unit(pred.float())
         t = encode_unit(target.float())
-        # One grouped MS-SSIM pass over all 10 channels (per channel), averaged per map below:
-        # the same as one call per map, several times faster on CPU.
+        # One MS-SSIM pass over all 10 channels (per channel), averaged per map below: the same
+        # as one call per map, several times faster on CPU.
         sims = ms_ssim_per_channel(p, t)
         total = p.new_zeros(())
         parts: dict[str, torch.Tensor] = {}

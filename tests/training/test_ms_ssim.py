@@ -95,6 +95,14 @@ def test_gradcheck_float64(shape, fast):
     assert torch.autograd.gradcheck(ms_ssim_per_channel, (x.requires_grad_(), y.requires_grad_()), fast_mode=fast)
 
 
+def test_autocast_does_not_change_the_computation():
+    x, y = _pair((1, 2, 40, 40), noise=0.2, seed=9)
+    plain = ms_ssim_per_channel(x, y)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        inside = ms_ssim_per_channel(x, y)
+    assert inside.dtype == torch.float32 and torch.equal(inside, plain)
+
+
 def test_shape_mismatch_raises():
     with pytest.raises(ValueError, match="two equal"):
         ms_ssim_per_channel(torch.zeros(1, 2, 16, 16), torch.zeros(1, 2, 16, 17))
