@@ -148,7 +148,9 @@ def model_contract(
     extras = {
         "model": {
             "architecture": "SurfaceNet generator: atrous ResNet (output stride 8) + ASPP, transposed-conv "
-                            "decoder with input-image skips, shared full-resolution features, one head per map",
+                            "decoder with input-image skips"
+                            + (" and encoder-feature skips at 1/4 and 1/2" if gen.encoder_skips else "")
+                            + ", shared full-resolution features, one head per map",
             "config": gen.config,
             "parameters": count_parameters(gen),
             "gflops_per_256px": round(count_flops(gen, torch.zeros(1, 3, 256, 256)) / 1e9, 3),

@@ -120,7 +120,8 @@ class GanStep:
         state: a checkpoint dict to resume from (weights, optimisers, weight average);
             ``state_path`` names it in errors.
         init_from: a checkpoint whose generator weights (its weight average where it has one)
-            start the run (ignored when resuming).
+            start the run (ignored when resuming). A checkpoint without encoder skips starts a
+            generator with them (:func:`.networks.expand_state_dict`: same function at step 0).
         last_checkpoint: named in the divergence error as the checkpoint that still holds good weights.
 
     Networks are built from ``torch.manual_seed(derive_seed(seed, "init"))``, so a run's start is
@@ -130,7 +131,13 @@ class GanStep:
     def __init__(self, config: Mapping[str, Any], *, device: torch.device, dist: ddp.DistInfo,
                  state: Mapping[str, Any] | None = None, state_path: str | Path | None = None,
                  init_from: str | Path | None = None, last_checkpoint: Path | None = None):
-        from .networks import build_discriminator, build_generator, generator_config, zero_unreached_aspp_taps
+        from .networks import (
+            build_discriminator,
+            build_generator,
+            expand_state_dict,
+            generator_config,
+            zero_unreached_aspp_taps,
+        )
 
         self.config = config
         self.device = device
@@ -165,8 +172,16 @@ class GanStep:
                 generator.load_state_dict(zeroed)
         if init_from is not None and state is None:
             init = load_checkpoint(init_from)
+            weights = inference_weights(init)
+            if generator.encoder_skips and not any(k.startswith("encoder_proj.") for k in weights):
+                # A generator without encoder skips starts this one exactly (zero weights on the
+                # new decoder inputs); anything else that differs fails the strict load below.
+                try:
+                    weights = expand_state_dict(weights, generator)
+                except ValueError:
+                    pass
             try:
-                generator.load_state_dict(inference_weights(init))
+                generator.load_state_dict(weights)
             except RuntimeError as exc:
                 raise ModelError(f"{init_from}: generator weights do not fit config generator ({exc})") from None
         # Channels-last is oneDNN's native layout: no reorder around every convolution on CPU.

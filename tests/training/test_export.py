@@ -205,3 +205,35 @@ def test_generator_without_image_pooling_exports_with_parity(tmp_path):
     assert max(report.parity.values()) < 1e-4
     out = _session(tmp_path / "np.onnx").run(None, {"image": np.zeros((1, 3, 64, 64), np.float32)})[0]
     assert out.shape == (1, 10, 64, 64)
+
+
+def test_encoder_skips_export_with_parity_and_stay_shift_equivariant(tmp_path):
+    """A generator with encoder skips (their weights woken up, so the path matters) exports with
+    parity at two sizes, and the ONNX graph keeps the shift-by-8 equivariance tiled capture needs:
+    a strip cropped at a multiple of 8 gives the full input's maps beyond the reach of its border
+    (this tiny generator's reach is ~153 px)."""
+    torch.manual_seed(9)
+    gen = build_generator({**TINY, "aspp_rates": [1, 2, 3], "aspp_image_pooling": False, "encoder_skips": True})
+    params = dict(gen.named_parameters())
+    with torch.no_grad():
+        for key, old in gen.grown_inputs.items():
+            params[key][old:].normal_(0.0, 0.2)
+    path = tmp_path / "enc.pt"
+    torch.save({"generator": gen.state_dict(), "generator_config": gen.config, "step": 1, "config": {}}, path)
+    report = export_onnx(path, tmp_path / "enc.onnx", verify_shapes=SHAPES, name="enc", threads=1)
+    assert max(report.parity.values()) < 1e-4
+    assert report.parameters == count_parameters(gen)
+    contract = parse_contract(_meta(tmp_path / "enc.onnx")[METADATA_KEY])
+    assert contract.extras["model"]["config"]["encoder_skips"] is True
+    assert "encoder-feature skips" in contract.extras["model"]["architecture"]
+    session = _session(tmp_path / "enc.onnx")
+    photo = np.random.default_rng(3).uniform(-1, 1, (1, 3, 32, 512)).astype(np.float32)
+    (full,) = session.run(["maps"], {"image": photo})
+    (part,) = session.run(["maps"], {"image": np.ascontiguousarray(photo[..., 48:432])})
+    assert np.abs(full[..., 48 + 160:48 + 224] - part[..., 160:224]).max() < 1e-5
+    # The skips are in the graph: with their decoder weights zeroed again the maps change.
+    gen.eval()
+    with torch.no_grad():
+        for key, old in gen.grown_inputs.items():
+            params[key][old:].zero_()
+        assert np.abs(full - gen(torch.from_numpy(photo)).numpy()).max() > 1e-3

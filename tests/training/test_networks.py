@@ -304,3 +304,132 @@ def test_zero_unreached_taps_changes_nothing_at_the_training_size():
             "config": {"crop_size": 256}}
     out, changed = with_unreached_taps_zeroed(ckpt)
     assert changed == [36] and out["optimizers"] is None
+
+
+# ------------------------------------------------------------------ encoder skips
+
+COMPACT_NP = {"name": "compact", "aspp_image_pooling": False}
+TINY_NP = {"name": "compact", "layers": [1, 1, 1, 1], "widths": [8, 8, 16, 16], "stem": 8, "aspp_channels": 16,
+           "aspp_rates": [1, 2, 3], "decoder_channels": [16, 8, 8], "aspp_image_pooling": False}
+
+
+def _randomise_bn(gen) -> None:
+    # Non-trivial BN affine and statistics, so that no path is accidentally constant.
+    with torch.no_grad():
+        for module in gen.modules():
+            if isinstance(module, torch.nn.BatchNorm2d):
+                module.weight.uniform_(0.5, 1.5)
+                module.bias.uniform_(-0.2, 0.2)
+                module.running_mean.uniform_(-0.2, 0.2)
+                module.running_var.uniform_(0.5, 2.0)
+
+
+def _wake_skips(gen, scale: float = 0.2) -> None:
+    """Random weights on the decoder inputs that read the encoder skips (zero at construction)."""
+    params = dict(gen.named_parameters())
+    with torch.no_grad():
+        for key, old in gen.grown_inputs.items():
+            params[key][old:].normal_(0.0, scale)
+
+
+def test_encoder_skips_start_as_the_generator_without_them():
+    from surfacenet_cli.training.networks import expand_state_dict
+
+    torch.manual_seed(5)
+    old = build_generator(COMPACT_NP)
+    _randomise_bn(old)
+    new = build_generator({**COMPACT_NP, "encoder_skips": True})
+    state = expand_state_dict(old.state_dict(), new)
+    new.load_state_dict(state)  # strict: every key and shape fits
+    assert set(state) - set(old.state_dict()) == {k for k in state if k.startswith("encoder_proj.")} != set()
+    for key, width in new.grown_inputs.items():
+        assert torch.equal(state[key][:width], old.state_dict()[key])
+        assert float(state[key][width:].abs().max()) == 0.0
+    for size in ((64, 96), (128, 128)):
+        photo = torch.rand(2, 3, *size) * 2 - 1
+        with torch.no_grad():
+            torch.testing.assert_close(new.eval()(photo), old.eval()(photo), atol=1e-5, rtol=0)
+            # Training mode: BN over the batch; the skips' own BN statistics still feed zero weights.
+            torch.testing.assert_close(new.train()(photo), old.train()(photo), atol=1e-5, rtol=0)
+    # The skip path is live: waking its weights changes the output.
+    _wake_skips(new)
+    with torch.no_grad():
+        photo = torch.rand(1, 3, 64, 64) * 2 - 1
+        assert (new.eval()(photo) - old.eval()(photo)).abs().max() > 1e-3
+
+
+def test_expand_state_dict_refuses_other_differences():
+    from surfacenet_cli.training.networks import expand_state_dict
+
+    new = build_generator({**TINY_NP, "encoder_skips": True})
+    other = build_generator({**TINY_NP, "aspp_channels": 24})
+    with pytest.raises(ValueError, match=r"aspp\..*does not fit"):
+        expand_state_dict(other.state_dict(), new)
+    wider = build_generator({**TINY_NP, "decoder_channels": [16, 12, 8]})
+    with pytest.raises(ValueError, match=r"decoder\.1\.up\.weight: shape \(19, 12, 4, 4\), expected \(19, 8, 4, 4\)"):
+        expand_state_dict(wider.state_dict(), new)
+    with pytest.raises(ValueError, match="missing keys"):
+        expand_state_dict({k: v for k, v in build_generator(TINY_NP).state_dict().items() if "heads" not in k}, new)
+    with pytest.raises(ValueError, match="no encoder skips"):
+        expand_state_dict(other.state_dict(), build_generator(TINY_NP))
+    with pytest.raises(ValueError, match="encoder_skips needs decoder 'learned'"):
+        build_generator({"name": "compact", "decoder": "interpolate", "encoder_skips": True})
+
+
+def test_encoder_skip_gradients_reach_the_new_weights():
+    """Step 0: the zero decoder inputs get gradients (the skips' features are not zero); the
+    projections get none yet (they feed zero weights). One SGD step later they do."""
+    torch.manual_seed(6)
+    gen = build_generator({**COMPACT_NP, "encoder_skips": True}).train()
+    params = dict(gen.named_parameters())
+    photo = torch.rand(2, 3, 64, 64) * 2 - 1
+    target = torch.randn(2, 10, 64, 64)
+    (gen(photo) * target).sum().backward()
+    for key, old in gen.grown_inputs.items():
+        assert params[key].grad[old:].abs().max() > 0, key
+    assert all(float(p.grad.abs().max()) == 0.0 for n, p in params.items() if n.startswith("encoder_proj."))
+    with torch.no_grad():
+        for p in gen.parameters():
+            p -= 1e-2 * p.grad
+    gen.zero_grad()
+    (gen(photo) * target).sum().backward()
+    for name in ("encoder_proj.0.0.weight", "encoder_proj.1.0.weight"):
+        assert params[name].grad.abs().max() > 0, name
+
+
+def test_encoder_skips_cost_matches_a_hand_count():
+    plain = build_generator(COMPACT_NP)
+    gen = build_generator({**COMPACT_NP, "encoder_skips": True})
+    c, layer1, stem = 16, 32, 32  # encoder_skip_channels, layer1 and stem widths of compact
+    out1, out2 = 32, 16  # decoder stages 1 (H/4 -> H/2) and 2 (H/2 -> H) output widths
+    # Two 1x1 convs (no bias) + BN (weight, bias); c more input channels of two 4x4 transposed convs.
+    assert count_parameters(gen) - count_parameters(plain) == (layer1 * c + 2 * c) + (stem * c + 2 * c) \
+        + c * out1 * 16 + c * out2 * 16
+    h = w = 256
+    quarter, half = (h // 4) * (w // 4), (h // 2) * (w // 2)
+    macs = quarter * c * layer1 + half * c * stem + quarter * c * 16 * out1 + half * c * 16 * out2
+    x = torch.zeros(1, 3, h, w)
+    assert count_flops(gen, x) - count_flops(plain, x) == 2 * macs
+
+
+@pytest.mark.parametrize("axis", [2, 3])
+def test_encoder_skips_keep_translation_equivariance(axis):
+    """Shifted by a multiple of 8 (the output stride), a crop's maps equal the full input's where
+    the crop's border is out of reach: what overlapping capture tiles need. The reach of this tiny
+    generator is ~153 px, so the crop is a long strip cut along one axis (the other axis keeps the
+    same borders); a shift of 4 breaks it, which shows the check can fail."""
+    torch.manual_seed(7)
+    gen = build_generator({**TINY_NP, "encoder_skips": True}).eval()
+    _randomise_bn(gen)
+    _wake_skips(gen)
+    shape = [1, 3, 32, 32]
+    shape[axis] = 512
+    photo = torch.rand(*shape) * 2 - 1
+    gaps = {}
+    for offset in (48, 44):
+        with torch.no_grad():
+            full = gen(photo).narrow(axis, offset, 384)
+            part = gen(photo.narrow(axis, offset, 384))
+        gaps[offset] = float((full - part).narrow(axis, 160, 64).abs().max())
+    assert gaps[48] < 1e-5
+    assert gaps[44] > 1e-4

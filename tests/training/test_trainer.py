@@ -342,6 +342,36 @@ def test_checkpoint_contents_and_init_from(tmp_path):
         Trainer(tiny(generator={"stem": 16}), tmp_path / "x", init_from=tmp_path / "run" / "last.pt")
 
 
+def test_init_from_a_checkpoint_without_encoder_skips(tmp_path):
+    """--init-from a generator without encoder skips into one with them: the old weights land in
+    their slices, the new decoder inputs start at zero, and training moves them."""
+    from surfacenet_cli.training.networks import build_generator, generator_config
+
+    config = tc.load_config(preset_name="compact-cpu", overrides=["generator.encoder_skips=true"])
+    assert generator_config(config["generator"]).encoder_skips
+    assert config["generator"] == {"name": "compact", "aspp_image_pooling": False, "encoder_skips": True}
+
+    torch.manual_seed(8)
+    plain = tiny()["generator"]
+    old = build_generator(plain)
+    save_checkpoint({"generator": old.state_dict(), "generator_config": old.config, "step": 7}, tmp_path / "old.pt")
+    trainer = Trainer(tiny(steps=2, generator={"encoder_skips": True}), tmp_path / "run", init_from=tmp_path / "old.pt")
+    gen = trainer.generator
+    state = {k: v.detach().clone() for k, v in gen.state_dict().items()}
+    for key, value in old.state_dict().items():
+        width = gen.grown_inputs.get(key)
+        assert torch.equal(state[key] if width is None else state[key][:width], value), key
+    for key, width in gen.grown_inputs.items():
+        assert float(state[key][width:].abs().max()) == 0.0
+    trainer.run()
+    after = gen.state_dict()
+    for key, width in gen.grown_inputs.items():
+        assert after[key][width:].abs().max() > 0, key
+    # Any other difference still fails as before.
+    with pytest.raises(ModelError, match="do not fit"):
+        Trainer(tiny(generator={"encoder_skips": True, "stem": 16}), tmp_path / "x", init_from=tmp_path / "old.pt")
+
+
 def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
     path = tmp_path / "last.pt"
     save_checkpoint({"generator": {}, "generator_config": {}, "step": 1}, path)

@@ -13,6 +13,7 @@ from .generator import (
     SurfaceNetGenerator,
     activate_maps,
     build_generator,
+    expand_state_dict,
     generator_config,
     zero_unreached_aspp_taps,
 )
@@ -25,6 +26,7 @@ __all__ = [
     "SurfaceNetGenerator",
     "activate_maps",
     "build_generator",
+    "expand_state_dict",
     "generator_config",
     "zero_unreached_aspp_taps",
     "DISCRIMINATORS",

@@ -115,6 +115,8 @@ class ResNet(nn.Module):
         self.layer2 = self._make_layer(cls, widths[1], layers[1], stride=2, dilate=False)
         self.layer3 = self._make_layer(cls, widths[2], layers[2], stride=2, dilate=True)
         self.layer4 = self._make_layer(cls, widths[3], layers[3], stride=2, dilate=True)
+        self.stem_channels = stem
+        self.layer1_channels = widths[0] * cls.expansion
         self.out_channels = widths[3] * cls.expansion
         for m in self.modules():
             if isinstance(m, nn.Conv2d):
@@ -146,6 +148,18 @@ class ResNet(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
         return self.layer4(self.layer3(self.layer2(self.layer1(x))))
+
+    def forward_pyramid(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The trunk's output and the two finer feature maps the decoder's encoder skips read.
+
+        Shape:
+            ``(B, C, H, W)`` -> ``(B, stem, H/2, W/2)`` (the stem after its ReLU, before the max
+            pool), ``(B, layer1_channels, H/4, W/4)`` (layer1's output) and
+            ``(B, out_channels, H/8, W/8)`` (what :meth:`forward` returns, computed the same way).
+        """
+        half = self.relu(self.bn1(self.conv1(x)))
+        quarter = self.layer1(self.maxpool(half))
+        return half, quarter, self.layer4(self.layer3(self.layer2(quarter)))
 
 
 def load_torchvision_weights(backbone: ResNet, path: str | Path) -> None:

@@ -8,6 +8,8 @@ Layout (paper, Sec. 3.1; ``H, W`` multiples of 8)::
       │              [cat] ─ ConvTranspose 4×4/2 + BN + ReLU + residual layers ─> H/4
       ├─ ...                    (×3: H/4, H/2, H)
       └─ full-res photo ─ [cat] ─ optional 3×3 refine blocks ─> F shared maps at (H, W)
+    optional encoder skips: ResNet layer1 (H/4) and stem (H/2) ─ 1×1 conv + BN + ReLU ─ [cat]
+      into the decoder stages whose input is at H/4 and H/2
     F maps ─ head per map (conv) ─ activations ─> (B,10,H,W), order of conventions.MAP_NAMES
 
 Heads enforce the ranges of :mod:`surfacenet_cli.conventions`: diffuse, roughness and specular
@@ -18,6 +20,12 @@ float32 even under bf16 autocast, so the output is always float32.
 Paper Table 3 variants: ``decoder="interpolate"`` (base: ASPP features bilinearly upsampled to
 full resolution, one 3×3 conv-BN-ReLU) vs ``"learned"`` (the transposed-convolution cascade), and
 ``input_skips`` on/off (concatenating the downsampled photo at every decoder stage).
+
+``encoder_skips`` (not in the paper) also gives the decoder the backbone's own features at 1/4
+and 1/2 scale (layer1's output and the stem's): the paper's decoder sees fine detail only as
+downsampled photos, while relief is local and high-frequency. The decoder input channels that
+read them start at zero, so such a generator starts as exactly the one without them
+(:func:`expand_state_dict` turns the weights of one into the other's).
 """
 
 from __future__ import annotations
@@ -43,6 +51,7 @@ __all__ = [
     "GENERATORS",
     "SurfaceNetGenerator",
     "build_generator",
+    "expand_state_dict",
     "generator_config",
     "zero_unreached_aspp_taps",
 ]
@@ -73,6 +82,9 @@ class GeneratorConfig:
             blocks or one per block (refine blocks use the last).
         refine_blocks: extra full-resolution conv-BN-ReLU + residual blocks (authors' code: 1).
         input_skips: concatenate the area-downsampled photo before every decoder stage.
+        encoder_skips: concatenate projected backbone features before the decoder stages whose
+            input is at H/4 (layer1's output) and H/2 (the stem's); needs the learned decoder.
+        encoder_skip_channels: channels of each encoder-skip projection (1×1 conv + BN + ReLU).
         head_kernel: kernel size of each map head (authors' code: 1).
         input_norm: ``"imagenet"`` re-normalises the [-1, 1] photo with ImageNet mean/std (for
             torchvision ImageNet backbone weights); ``"none"`` feeds it as is.
@@ -94,6 +106,8 @@ class GeneratorConfig:
     residual_layers: int | tuple[int, ...] = 1
     refine_blocks: int = 0
     input_skips: bool = True
+    encoder_skips: bool = False
+    encoder_skip_channels: int = 16
     head_kernel: int = 1
     input_norm: str = "none"
     backbone_weights: str | None = None
@@ -161,6 +175,10 @@ def generator_config(config: Mapping[str, Any] | GeneratorConfig | str | None = 
         raise ValueError(f"residual_layers needs 1 or 3 counts, got {list(cfg.residual_layers)}")
     if cfg.head_kernel % 2 != 1:
         raise ValueError(f"head_kernel must be odd, got {cfg.head_kernel}")
+    if cfg.encoder_skips and cfg.decoder != "learned":
+        raise ValueError("encoder_skips needs decoder 'learned' (the interpolate decoder has no H/4, H/2 stages)")
+    if cfg.encoder_skips and cfg.encoder_skip_channels < 1:
+        raise ValueError(f"encoder_skip_channels must be positive, got {cfg.encoder_skip_channels}")
     return cfg
 
 
@@ -183,6 +201,11 @@ class UpBlock(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.res(self.relu(self.bn(self.up(x))))
+
+
+def _projection(in_ch: int, out_ch: int) -> nn.Sequential:
+    """1×1 conv + BN + ReLU: an encoder skip's few channels."""
+    return nn.Sequential(nn.Conv2d(in_ch, out_ch, 1, bias=False), nn.BatchNorm2d(out_ch), nn.ReLU(inplace=True))
 
 
 class SameBlock(nn.Module):
@@ -252,9 +275,26 @@ class SurfaceNetGenerator(nn.Module):
         skip = 3 if config.input_skips else 0
         res = config.residual_layers
         res = tuple(res) if isinstance(res, tuple) else (res,) * 3
+        self.encoder_skips = config.encoder_skips
+        #: decoder weight key -> its input channels without encoder skips (the rest read the skips).
+        self.grown_inputs: dict[str, int] = {}
         if self.learned:
             widths = (config.aspp_channels, *config.decoder_channels)
-            self.decoder = nn.ModuleList(UpBlock(widths[i] + skip, widths[i + 1], res[i]) for i in range(3))
+            # Decoder stage i reads H/8, H/4, H/2 features; stages 1 and 2 get layer1's and the stem's.
+            enc = (0, config.encoder_skip_channels, config.encoder_skip_channels) if self.encoder_skips else (0, 0, 0)
+            self.decoder = nn.ModuleList(UpBlock(widths[i] + skip + enc[i], widths[i + 1], res[i]) for i in range(3))
+            if self.encoder_skips:
+                self.encoder_proj = nn.ModuleList([
+                    _projection(self.backbone.layer1_channels, config.encoder_skip_channels),
+                    _projection(self.backbone.stem_channels, config.encoder_skip_channels),
+                ])
+                for i in (1, 2):
+                    old = widths[i] + skip
+                    self.grown_inputs[f"decoder.{i}.up.weight"] = old
+                    # Zero weights on the new inputs: the output is exactly the network's without
+                    # them, and these weights still get gradients (their inputs are not zero).
+                    with torch.no_grad():
+                        self.decoder[i].up.weight[old:].zero_()
         else:
             self.decoder = nn.ModuleList([SameBlock(config.aspp_channels + skip, config.decoder_channels[-1], 0)])
         features = config.decoder_channels[-1]
@@ -267,8 +307,16 @@ class SurfaceNetGenerator(nn.Module):
             {name: nn.Conv2d(features, MAPS[name].channels, config.head_kernel, padding=pad) for name in MAP_NAMES}
         )
 
-    def _cat(self, feat: torch.Tensor, image: torch.Tensor, factor: int) -> torch.Tensor:
-        return torch.cat([feat, _area_down(image, factor).to(feat.dtype)], dim=1) if self.input_skips else feat
+    def _cat(self, feat: torch.Tensor, image: torch.Tensor, factor: int,
+             encoded: torch.Tensor | None = None) -> torch.Tensor:
+        # Order [features, photo, encoder skip]: the encoder skip's channels come last, so the
+        # weights of a generator without them are a leading slice (see expand_state_dict).
+        parts = [feat]
+        if self.input_skips:
+            parts.append(_area_down(image, factor).to(feat.dtype))
+        if encoded is not None:
+            parts.append(encoded.to(feat.dtype))
+        return torch.cat(parts, dim=1) if len(parts) > 1 else feat
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         if not (torch.onnx.is_in_onnx_export() or torch.compiler.is_compiling() or torch.jit.is_tracing()):
@@ -277,10 +325,16 @@ class SurfaceNetGenerator(nn.Module):
             if image.shape[2] % 8 or image.shape[3] % 8:
                 raise ValueError(f"generator input H and W must be multiples of 8, got {tuple(image.shape[2:])}")
         x = image * self.in_scale + self.in_shift
-        feat = self.aspp(self.backbone(x))
+        if self.encoder_skips:
+            half, quarter, deep = self.backbone.forward_pyramid(x)
+            encoded = [None, self.encoder_proj[0](quarter), self.encoder_proj[1](half)]
+            feat = self.aspp(deep)
+        else:
+            encoded = [None, None, None]
+            feat = self.aspp(self.backbone(x))
         if self.learned:
             for i, block in enumerate(self.decoder):
-                feat = block(self._cat(feat, image, 8 >> i))
+                feat = block(self._cat(feat, image, 8 >> i, encoded[i]))
         else:
             feat = F.interpolate(feat, size=image.shape[2:], mode="bilinear", align_corners=False)
             feat = self.decoder[0](self._cat(feat, image, 1))
@@ -303,6 +357,47 @@ def zero_unreached_aspp_taps(state: Mapping[str, torch.Tensor], config: Mapping[
     """
     rates = generator_config(dict(config)).aspp_rates
     return zero_unreached_taps(state, "aspp.0.", rates, crop_size // OUTPUT_STRIDE)
+
+
+def expand_state_dict(state: Mapping[str, torch.Tensor], model: SurfaceNetGenerator) -> dict[str, torch.Tensor]:
+    """The weights of a generator without encoder skips, for ``model`` (the same with them).
+
+    Every key of ``state`` keeps its value; the decoder weights that ``model`` widened for the
+    skips get ``state``'s values in their leading input channels and zeros in the new ones; the
+    projections (``encoder_proj.*``) keep ``model``'s own initial values. The result loads into
+    ``model`` strictly and computes what ``state`` computes without the skips (float rounding
+    aside), in eval and in training mode.
+
+    Raises:
+        ValueError: ``state`` differs from ``model`` in anything else (naming the first keys),
+            or ``model`` has no encoder skips.
+    """
+    if not model.grown_inputs:
+        raise ValueError("the model has no encoder skips to expand into")
+    own = model.state_dict()
+    new_keys = {k for k in own if k.startswith("encoder_proj.")}
+    missing = sorted(set(own) - set(state) - new_keys)
+    unexpected = sorted(set(state) - set(own))
+    if missing or unexpected:
+        raise ValueError(f"missing keys {missing[:4]}, unexpected keys {unexpected[:4]}")
+    out: dict[str, torch.Tensor] = {}
+    for key, target in own.items():
+        if key in new_keys and key not in state:
+            out[key] = target.clone()
+            continue
+        value = state[key]
+        if key in model.grown_inputs:
+            old = model.grown_inputs[key]
+            if tuple(value.shape) != (old, *target.shape[1:]):
+                raise ValueError(f"{key}: shape {tuple(value.shape)}, expected ({old}, {', '.join(map(str, target.shape[1:]))})")
+            grown = torch.zeros_like(target)
+            grown[:old] = value.to(target.dtype)
+            out[key] = grown
+        elif tuple(value.shape) != tuple(target.shape):
+            raise ValueError(f"{key}: shape {tuple(value.shape)} does not fit {tuple(target.shape)}")
+        else:
+            out[key] = value
+    return out
 
 
 def build_generator(config: Mapping[str, Any] | GeneratorConfig | str | None = None) -> SurfaceNetGenerator:
