@@ -193,9 +193,16 @@ def averaged_checkpoint(states: list[dict[str, Any]]) -> dict[str, Any]:
     Raises:
         ModelError: fewer than one state, or generators of different architectures.
     """
+    from .networks import generator_config
+
     if not states:
         raise ModelError("nothing to average: no checkpoints given")
-    configs = [s["generator_config"] for s in states]
+    # Resolved, so that a checkpoint written before a config field was added (it lacks the key,
+    # which means the field's default) compares equal to a later one of the same architecture.
+    try:
+        configs = [generator_config(dict(s["generator_config"])).to_dict() for s in states]
+    except ValueError as exc:
+        raise ModelError(f"cannot average checkpoints: bad generator_config ({exc})") from None
     if any(c != configs[-1] for c in configs):
         raise ModelError("cannot average checkpoints of different generator architectures")
     weights = [inference_weights(s) for s in states]

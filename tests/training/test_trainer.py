@@ -656,6 +656,13 @@ def test_averaged_checkpoint_is_the_float64_mean_of_the_generators(tmp_path):
     other = {**states[0], "generator_config": {**states[0]["generator_config"], "stem": 16}}
     with pytest.raises(ModelError, match="different generator architectures"):
         averaged_checkpoint([states[1], other])
+    # A config written before a field existed (here encoder_skips) means its default: same architecture.
+    older = {**states[0], "generator_config": {k: v for k, v in states[0]["generator_config"].items()
+                                               if not k.startswith("encoder_skip")}}
+    assert averaged_checkpoint([older, states[1]])["averaged_steps"] == [100, 200]
+    skips = {**states[0], "generator_config": {**states[0]["generator_config"], "encoder_skips": True}}
+    with pytest.raises(ModelError, match="different generator architectures"):
+        averaged_checkpoint([states[1], skips])
     with pytest.raises(ModelError, match="nothing to average"):
         averaged_checkpoint([])
 
