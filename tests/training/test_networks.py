@@ -358,6 +358,30 @@ def test_encoder_skips_start_as_the_generator_without_them():
         assert (new.eval()(photo) - old.eval()(photo)).abs().max() > 1e-3
 
 
+def test_encoder_skips_built_from_the_same_seed_leave_the_rest_unchanged():
+    """Same seed, with and without skips: every other weight is identical (so a fresh run is the
+    same function at step 0) and the global RNG ends in the same state (so the discriminator built
+    next is identical too: a paired comparison differs only by the skips)."""
+    torch.manual_seed(11)
+    plain = build_generator(TINY_NP).state_dict()
+    after_plain = torch.rand(4)
+    torch.manual_seed(11)
+    gen = build_generator({**TINY_NP, "encoder_skips": True})
+    assert torch.equal(torch.rand(4), after_plain)
+    state = gen.state_dict()
+    for key, value in plain.items():
+        width = gen.grown_inputs.get(key)
+        assert torch.equal(state[key] if width is None else state[key][:width], value), key
+    for key, width in gen.grown_inputs.items():
+        assert float(state[key][width:].abs().max()) == 0.0
+    assert gen.decoder[1].up.in_channels == state["decoder.1.up.weight"].shape[0] == 16 + 3 + 16
+    # The projections are random (not zero) and depend on the seed.
+    torch.manual_seed(12)
+    other = build_generator({**TINY_NP, "encoder_skips": True}).state_dict()
+    assert state["encoder_proj.0.0.weight"].abs().min() > 0
+    assert not torch.equal(other["encoder_proj.0.0.weight"], state["encoder_proj.0.0.weight"])
+
+
 def test_expand_state_dict_refuses_other_differences():
     from surfacenet_cli.training.networks import expand_state_dict
 

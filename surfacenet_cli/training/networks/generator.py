@@ -280,21 +280,9 @@ class SurfaceNetGenerator(nn.Module):
         self.grown_inputs: dict[str, int] = {}
         if self.learned:
             widths = (config.aspp_channels, *config.decoder_channels)
-            # Decoder stage i reads H/8, H/4, H/2 features; stages 1 and 2 get layer1's and the stem's.
-            enc = (0, config.encoder_skip_channels, config.encoder_skip_channels) if self.encoder_skips else (0, 0, 0)
-            self.decoder = nn.ModuleList(UpBlock(widths[i] + skip + enc[i], widths[i + 1], res[i]) for i in range(3))
+            self.decoder = nn.ModuleList(UpBlock(widths[i] + skip, widths[i + 1], res[i]) for i in range(3))
             if self.encoder_skips:
-                self.encoder_proj = nn.ModuleList([
-                    _projection(self.backbone.layer1_channels, config.encoder_skip_channels),
-                    _projection(self.backbone.stem_channels, config.encoder_skip_channels),
-                ])
-                for i in (1, 2):
-                    old = widths[i] + skip
-                    self.grown_inputs[f"decoder.{i}.up.weight"] = old
-                    # Zero weights on the new inputs: the output is exactly the network's without
-                    # them, and these weights still get gradients (their inputs are not zero).
-                    with torch.no_grad():
-                        self.decoder[i].up.weight[old:].zero_()
+                self._add_encoder_skips(config.encoder_skip_channels)
         else:
             self.decoder = nn.ModuleList([SameBlock(config.aspp_channels + skip, config.decoder_channels[-1], 0)])
         features = config.decoder_channels[-1]
@@ -306,6 +294,30 @@ class SurfaceNetGenerator(nn.Module):
         self.heads = nn.ModuleDict(
             {name: nn.Conv2d(features, MAPS[name].channels, config.head_kernel, padding=pad) for name in MAP_NAMES}
         )
+
+    def _add_encoder_skips(self, channels: int) -> None:
+        """Projections of layer1 (H/4) and the stem (H/2) for decoder stages 1 and 2 (whose input is
+        at H/4 and H/2), whose transposed convolutions get ``channels`` more, zero, input channels.
+
+        Zero weights on the new inputs make the output exactly the network's without them, and
+        they still get gradients (their inputs are not zero). Nothing here draws from the global
+        RNG (the projections are initialised from a forked stream seeded from the current seed):
+        built after the same seed, the rest of this generator, and whatever is built after it
+        (the discriminator), is initialised exactly as without encoder skips.
+        """
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(torch.initial_seed() ^ 0x5EED5)
+            self.encoder_proj = nn.ModuleList([
+                _projection(self.backbone.layer1_channels, channels),
+                _projection(self.backbone.stem_channels, channels),
+            ])
+        for i in (1, 2):
+            up = self.decoder[i].up
+            self.grown_inputs[f"decoder.{i}.up.weight"] = up.in_channels
+            # ConvTranspose2d weights are (in, out, kh, kw): the new inputs are trailing rows.
+            zeros = up.weight.new_zeros((channels, *up.weight.shape[1:]))
+            up.weight = nn.Parameter(torch.cat([up.weight.detach(), zeros]))
+            up.in_channels += channels
 
     def _cat(self, feat: torch.Tensor, image: torch.Tensor, factor: int,
              encoded: torch.Tensor | None = None) -> torch.Tensor:
