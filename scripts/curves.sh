@@ -1,0 +1,46 @@
+#!/usr/bin/env bash
+# Learning curves at equal wall-clock budget (issue: pick the 0.3.0 recipe by curves).
+#
+#   scripts/curves.sh SECONDS NAME [NAME ...]
+#
+# Trains each named candidate for SECONDS of wall-clock time, one after the other (one run at a
+# time, the machine otherwise quiet), in runs/curves/NAME: a run that already has a checkpoint
+# is resumed, so calling this again adds the same budget to every candidate. The run is stopped
+# with SIGINT, which makes `surfacenet train` write last.pt and exit 130. Then
+#   python scripts/learning_curves.py runs/curves/* -o docs/images/curves.png
+# plots validation normal correlation and rendering RMSE against samples seen.
+set -uo pipefail
+cd "$(dirname "$0")/.."
+BIN=${BIN:-.venv/bin}
+INIT=${INIT:-models/checkpoints/surfacenet-compact.pt}
+budget=$1
+shift
+# Validation every 500 steps (3,000 samples at batch 6) gives a curve point every few minutes.
+common=(--preset compact-cpu --set validation.every=500 -q)
+
+candidate_args() {
+  case "$1" in
+    default-init) echo "--init-from $INIT" ;;                      # the default preset from 0.2.1
+    default-scratch) echo "" ;;                                      # the default preset from scratch
+    skips-init) echo "--init-from $INIT --set generator.encoder_skips=true" ;;  # + encoder skips
+    *) echo "unknown candidate $1 (default-init, default-scratch, skips-init)" >&2; return 1 ;;
+  esac
+}
+
+for name in "$@"; do
+  out=runs/curves/$name
+  args=$(candidate_args "$name") || exit 2
+  if [ -f "$out/last.pt" ]; then
+    cmd=("$BIN/surfacenet" train --resume "$out/last.pt" -q)
+  else
+    # shellcheck disable=SC2206
+    cmd=("$BIN/surfacenet" train "${common[@]}" -o "$out" $args)
+  fi
+  echo "$(date -u +%H:%M:%S) $name: ${cmd[*]} (for ${budget} s)"
+  timeout -s INT -k 120 "$budget" "${cmd[@]}"
+  status=$?
+  # 124/130: stopped by the budget (the checkpoint is written); 0: the run reached its last step.
+  if [ "$status" -ne 0 ] && [ "$status" -ne 124 ] && [ "$status" -ne 130 ]; then
+    echo "$name: training failed (exit $status)" >&2
+  fi
+done
