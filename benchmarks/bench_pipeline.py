@@ -43,6 +43,8 @@ BASELINE_0_2_1 = "4791bc1"
 
 def _worker(args: argparse.Namespace) -> int:
     """Runs inside the subprocess, importing ``surfacenet_cli`` from ``PYTHONPATH``."""
+    # As `surfacenet train` runs (set before torch loads), for every version measured.
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     from surfacenet_cli.training.config import load_config
     from surfacenet_cli.training.trainer import Trainer
     overrides = ["validation.every=0", "checkpoint.every=0", "log_every=1", "loss.adversarial_start=0",

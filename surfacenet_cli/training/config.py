@@ -203,10 +203,11 @@ PRESETS: dict[str, dict[str, Any]] = {
         "crop_schedule": _CPU_CROP_SCHEDULE,
         "channels_last": True,
         "device": "cpu",
-        # One torch thread plus one loader process (which also renders) on two cores: the next
-        # batch is made while the step runs, and nothing spins when other jobs share the cores
-        # (two torch threads were 2-10x slower per step than one on the loaded 2-core machine).
-        "num_threads": 1,
+        # Two torch threads plus one loader process (which also renders) at a lower priority,
+        # with passively waiting OpenMP threads (`surfacenet train` sets OMP_WAIT_POLICY): the
+        # loader fills the step's idle moments (1.18x the samples/s of one thread + the loader
+        # on its own core; make bench-train). On a machine shared with other jobs use --threads 1.
+        "num_threads": 2,
         "real_batch_size": 3,
         # No ASPP image pooling: capture's tiles then agree (the pooled summary differs per tile).
         "generator": {"name": "compact", "aspp_image_pooling": False},

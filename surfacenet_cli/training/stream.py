@@ -7,6 +7,7 @@ loader workers; the photos are rendered on the training device (:meth:`DataStrea
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 from collections.abc import Iterator, Mapping, Sequence
@@ -356,20 +357,29 @@ class DataStream:
         from torch.utils.data import DataLoader
 
         steps = _Steps(self, start, end, batch_size, real_batch_size, render=self.device.type == "cpu")
+        # On the CPU the loader runs below the step's priority: with as many torch threads as
+        # cores, it fills the cores' idle moments instead of preempting the step's threads.
+        nice = LOADER_NICE if self.device.type == "cpu" else 0
         loader = DataLoader(steps, batch_size=None, shuffle=False, num_workers=workers,
                             pin_memory=self.device.type == "cuda", prefetch_factor=2,
-                            worker_init_fn=_ignore_stop_signals)
+                            worker_init_fn=functools.partial(_init_worker, nice=nice))
         for part in loader:
             yield self.finish(part)
 
 
-def _ignore_stop_signals(worker_id: int) -> None:
+#: Niceness of CPU-training loader processes (see :meth:`DataStream.loader`).
+LOADER_NICE = 10
+
+
+def _init_worker(worker_id: int, *, nice: int = 0) -> None:
     # Ctrl-C reaches the whole process group: the main process stops the run cleanly and ends
     # its workers; a worker dying of the signal first would break the batch it is making.
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    if nice:
+        os.nice(nice)
 
 
 class _Steps(torch.utils.data.Dataset):
