@@ -57,7 +57,13 @@ key                        meaning
                            ``families``, ``cache_dir``),
                            ``material_folder`` (pbr-style folders), ``deschaintre`` (map strips);
                            ``split``: the split-file key (``des19``/``pbr``) whose ``train``
-                           names are kept (validation names always dropped)
+                           names are kept (validation names always dropped); a ``deschaintre``
+                           source may add ``authors_share`` (share of its samples rendered
+                           with the des19 authors' roughness lift ``o + (1 - o) r``, ``o`` =
+                           ``roughness_offset``, null = ``fidelity.FidelityConvention``'s) and
+                           ``stored_photo_share`` (share of the samples of train strips that
+                           have an authors' render in ``input_path``, default the ``input``
+                           folder next to ``path``, that use it as the photo); 0 = off
 ``data.real_photos``       list of ``{path, weight}`` photo folders for the unlabeled stream;
                            the split file's ``real_holdout`` photos are left out
 ``data.scenes``            keyword arguments of ``datasets.render_inputs``: ``natural_fraction``;
@@ -226,7 +232,11 @@ PRESETS: dict[str, dict[str, Any]] = {
             "sources": [
                 {"type": "procedural", "weight": 1.0, "pool_size": 48, "resolution": 256, "refresh_every": 2},
                 {"type": "material_folder", "path": "pbr", "weight": 0.6, "split": "pbr"},
-                {"type": "deschaintre", "path": "des19/gt", "weight": 0.4, "split": "des19"},
+                # Half of the des19 samples rendered with the authors' roughness lift, and 30 % of
+                # those of train strips with an authors' render use it as the photo: validation's
+                # des19 flash photos are the authors' renders (`surfacenet fidelity`'s findings).
+                {"type": "deschaintre", "path": "des19/gt", "weight": 0.4, "split": "des19",
+                 "authors_share": 0.5, "stored_photo_share": 0.3, "input_path": "des19/input"},
             ],
             # Flash crops rendered as tiles of larger phone photos (scenes.TilePlacement defaults):
             # capture's tiles of a 2048² photo mostly never see the highlight.
@@ -368,6 +378,7 @@ def validate(config: Mapping[str, Any]) -> dict[str, Any]:
             raise InputError(f"config data.sources[{i}] weight must be >= 0")
         if source["type"] != "procedural" and not source.get("path"):
             raise InputError(f"config data.sources[{i}] ({source['type']}) needs a path")
+        _check_des19_options(source, i)
     if sum(float(s.get("weight", 1.0)) for s in sources) <= 0:
         raise InputError("config data.sources weights sum to 0")
     weights = config["loss"].get("map_weights") or {}
@@ -397,6 +408,24 @@ def validate(config: Mapping[str, Any]) -> dict[str, Any]:
         if not isinstance(folder, Mapping) or not folder.get("path"):
             raise InputError(f"config data.real_photos[{i}] must be {{path, weight}}; got {folder!r}")
     return dict(config)
+
+
+_DES19_OPTIONS = ("authors_share", "stored_photo_share", "roughness_offset", "input_path")
+
+
+def _check_des19_options(source: Mapping[str, Any], i: int) -> None:
+    """The des19 domain options of a source (``stream._load_bank``): deschaintre sources only."""
+    given = [key for key in _DES19_OPTIONS if source.get(key) not in (None, 0, 0.0)]
+    if given and source["type"] != "deschaintre":
+        raise InputError(f"config data.sources[{i}]: {', '.join(given)} only apply to a deschaintre source")
+    for key in ("authors_share", "stored_photo_share"):
+        value = source.get(key, 0.0)
+        if not isinstance(value, (int, float)) or isinstance(value, bool) or not 0 <= value <= 1:
+            raise InputError(f"config data.sources[{i}].{key} must be a share in [0, 1]; got {value!r}")
+    offset = source.get("roughness_offset")
+    if offset is not None and (not isinstance(offset, (int, float)) or isinstance(offset, bool)
+                               or not 0 <= offset < 1):
+        raise InputError(f"config data.sources[{i}].roughness_offset must be in [0, 1) or null; got {offset!r}")
 
 
 def preset(name: str) -> dict[str, Any]:

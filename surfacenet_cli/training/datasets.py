@@ -52,6 +52,7 @@ __all__ = [
     "random_window",
     "crop_resize",
     "recolour_albedo",
+    "lift_roughness",
     "augment",
     "render_inputs",
     "metered_highlight_gain",
@@ -226,6 +227,27 @@ def with_normals(svbrdf: torch.Tensor, normals: torch.Tensor | None) -> torch.Te
         if normals.shape != out[sl].shape:
             raise ValueError(f"normals must be {tuple(out[sl].shape)}, got {tuple(normals.shape)}")
         out[sl] = normals
+    return out
+
+
+def lift_roughness(svbrdf: torch.Tensor, offset: torch.Tensor | float) -> torch.Tensor:
+    """The maps with the roughness used as ``o + (1 − o)·r``; a new tensor.
+
+    This is how the des19 authors' renderer uses a stored roughness ``r``
+    (:attr:`fidelity.FidelityConvention.roughness_offset`, fitted ``o ≈ 0.05``): rendering lifted
+    maps reproduces their photos, whose highlights are never as sharp as ``r`` alone would give.
+    ``o = 0`` returns the maps' values exactly.
+
+    Args:
+        svbrdf: ``(B, 10, H, W)`` or ``(10, H, W)`` maps in the conventions.
+        offset: ``o`` in [0, 1), one number or one per item ``(B,)``.
+    """
+    out = svbrdf.clone()
+    sl = CHANNEL_SLICES["roughness"]
+    o = torch.as_tensor(offset, dtype=svbrdf.dtype, device=svbrdf.device)
+    if o.ndim == 1:
+        o = o.view(-1, *([1] * (svbrdf.ndim - 1)))
+    out[..., sl, :, :] = o + (1 - o) * svbrdf[..., sl, :, :]
     return out
 
 

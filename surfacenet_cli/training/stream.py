@@ -75,11 +75,27 @@ class ProceduralPool:
 
 
 class MaterialBank:
-    """Ground-truth materials kept in memory (by :class:`datasets.MaterialDataset`)."""
+    """Ground-truth materials kept in memory (by :class:`datasets.MaterialDataset`).
 
-    def __init__(self, name: str, dataset: Any):
+    A ``deschaintre`` source may also render some of its samples the des19 authors' way
+    (``authors_share``: maps lifted by ``roughness_offset`` for rendering,
+    :func:`datasets.lift_roughness`) and use the authors' stored renders of its training strips as
+    the photo of others (``stored_photo_share``); see :func:`_load_bank`.
+
+    Attributes:
+        photos: per material, ``None`` or ``(maps, photo)``: the authors' render ``(3, h, w)``
+            (sRGB as stored, float32) and the maps resampled to it ``(10, h, w)`` (as validation
+            pairs them, :func:`evaluation.des19_pairs`).
+    """
+
+    def __init__(self, name: str, dataset: Any, *, authors_share: float = 0.0, roughness_offset: float = 0.0,
+                 stored_photo_share: float = 0.0,
+                 photos: Sequence[tuple[torch.Tensor, torch.Tensor] | None] | None = None):
         self.name = name
         self.dataset = dataset
+        self.authors_share, self.roughness_offset = float(authors_share), float(roughness_offset)
+        self.stored_photo_share = float(stored_photo_share)
+        self.photos = list(photos) if photos is not None else [None] * len(dataset.maps)
 
     def __len__(self) -> int:
         return len(self.dataset.maps)
@@ -90,6 +106,11 @@ class MaterialBank:
     @property
     def names(self) -> list[str]:
         return self.dataset.names
+
+    @property
+    def authors_options(self) -> bool:
+        """Whether this source draws the authors' roughness lift or stored photos at all."""
+        return self.authors_share > 0 or self.stored_photo_share > 0
 
 
 def _resolve(root: Path, path: str | os.PathLike) -> Path:
@@ -139,7 +160,57 @@ def _load_bank(spec: Mapping[str, Any], root: Path, split: Mapping[str, Any] | N
     if not materials:
         raise DatasetError(f"{path}: no training materials left after the split")
     dataset = MaterialDataset(materials, crop_size=crop, image="none")
-    return MaterialBank(f"{spec['type']}:{path}", dataset)
+    options: dict[str, Any] = {}
+    if spec["type"] == "deschaintre":
+        from .fidelity import DEFAULT_CONVENTION
+
+        offset = spec.get("roughness_offset")
+        options = {"authors_share": float(spec.get("authors_share", 0.0)),
+                   "stored_photo_share": float(spec.get("stored_photo_share", 0.0)),
+                   "roughness_offset": DEFAULT_CONVENTION.roughness_offset if offset is None else float(offset)}
+        if options["stored_photo_share"] > 0:
+            inputs = _resolve(root, spec["input_path"]) if spec.get("input_path") else path.parent / "input"
+            options["photos"] = _authors_photos(materials, _stored_photo_names(spec, split, exclude), inputs)
+    return MaterialBank(f"{spec['type']}:{path}", dataset, **options)
+
+
+def _stored_photo_names(spec: Mapping[str, Any], split: Mapping[str, Any] | None, exclude: set[str]) -> set[str]:
+    """The names whose authors' render may be trained on: the split's train list for the source's
+    key, minus every validation name (a validation photo must never be seen in training)."""
+    key = spec.get("split")
+    train = (split or {}).get("train", {}).get(key) if key else None
+    if train is None:
+        raise InputError(f"data.sources ({spec['path']}): stored_photo_share needs a split file with train "
+                         "names for the source's split key, so that no validation render is trained on")
+    return set(train) - exclude - set((split or {}).get("validation", {}).get(key, []))
+
+
+def _authors_photos(materials: Sequence[Any], allowed: set[str], inputs: Path,
+                    ) -> list[tuple[torch.Tensor, torch.Tensor] | None]:
+    """Per material, ``(maps resampled to the photo, photo)`` of its authors' render in ``inputs``
+    (first tile of ``NAME.png``, as validation reads it), or ``None``."""
+    import numpy as np
+
+    # Validation's own reading and resampling (evaluation.des19_pairs), so that a training pair
+    # is exactly the pair validation would show for that strip.
+    from .evaluation import _find_image, _first_tile, resize_maps
+    from .materials import stack_maps
+
+    def chw(array: Any) -> torch.Tensor:
+        return torch.from_numpy(np.ascontiguousarray(np.moveaxis(array, -1, 0), dtype=np.float32))
+
+    out: list[tuple[torch.Tensor, torch.Tensor] | None] = []
+    for material in materials:
+        file = _find_image(inputs, material.name) if material.name in allowed else None
+        if file is None:
+            out.append(None)
+            continue
+        photo = _first_tile(file)
+        maps = resize_maps(material.maps, photo.shape[:2])
+        out.append((chw(stack_maps(maps)), chw(photo)))
+    if not any(out):
+        raise DatasetError(f"{inputs}: no authors' render of a training strip found (stored_photo_share > 0)")
+    return out
 
 
 def _load_photos(folders: Sequence[Mapping[str, Any]], root: Path, split: Mapping[str, Any] | None,
@@ -250,7 +321,12 @@ class DataStream:
             if isinstance(source, ProceduralPool):
                 out.append({"type": "procedural", "weight": weight, "pool_size": source.pool_size})
             else:
-                out.append({"type": source.name, "weight": weight, "materials": len(source)})
+                entry = {"type": source.name, "weight": weight, "materials": len(source)}
+                if source.authors_options:
+                    entry.update(authors_share=source.authors_share, roughness_offset=source.roughness_offset,
+                                 stored_photo_share=source.stored_photo_share,
+                                 stored_photos=sum(p is not None for p in source.photos))
+                out.append(entry)
         return {"sources": out, "real_photos": 0 if self.photos is None else len(self.photos.images)}
 
     def materials(self, step: int, batch_size: int, real_batch_size: int) -> dict[str, Any]:
@@ -264,14 +340,21 @@ class DataStream:
                 source.advance(step)
         crop = self.crop_at(step)
         g = step_generator(self.seed, step, self.rank, "data")
+        # The des19 options' choices come from their own stream: with them off, nothing is drawn
+        # from it and every other draw of the step is what it was before they existed.
+        authors = any(isinstance(s, MaterialBank) and s.authors_options for s in self.sources)
+        choice = step_generator(self.seed, step, self.rank, "des19") if authors else None
         picks = torch.multinomial(self.weights, batch_size, replacement=True, generator=g).tolist()
-        samples, names = [], []
+        samples, names, photos, offsets = [], [], [], []
         for i in picks:
-            maps, name = self._sample(i, g, crop)
+            maps, name, photo, offset = self._sample(i, g, crop, choice)
             samples.append(maps)
             names.append(name)
+            photos.append(photo)
+            offsets.append(offset)
+        stored = [photo is not None for photo in photos]
         if self.swap_normals > 0 or self.flat_normals > 0:
-            samples, names = self._remix_normals(samples, names, step, crop)
+            samples, names = self._remix_normals(samples, names, step, crop, keep=stored)
         real = None
         if self.photos is not None and real_batch_size > 0:
             rg = step_generator(self.seed, step, self.rank, "real")
@@ -280,7 +363,14 @@ class DataStream:
             if crop < real.shape[-1]:
                 # Photo crops come at the largest side; a random window of each gives this step's.
                 real = torch.stack([_window(photo, crop, rg) for photo in real])
-        return {"step": step, "svbrdf": torch.stack(samples), "real": real, "names": names}
+        part = {"step": step, "svbrdf": torch.stack(samples), "real": real, "names": names}
+        if authors:
+            # "photo": the stored photos where "stored" (zeros elsewhere); "roughness_offset": the
+            # lift each item is rendered with (0 = the maps as they are).
+            part["stored"] = torch.tensor(stored, dtype=torch.bool)
+            part["photo"] = torch.stack([torch.zeros(3, crop, crop) if p is None else p for p in photos])
+            part["roughness_offset"] = torch.tensor(offsets, dtype=torch.float32)
+        return part
 
     def crop_at(self, step: int) -> int:
         """The crop side of step ``step`` (:func:`.curriculum.crop_at`; ``crop_size`` without one)."""
@@ -288,43 +378,90 @@ class DataStream:
 
         return crop_at(self.crop_phases, step, self.total_steps, seed=self.seed, default=self.crop)
 
-    def _sample(self, source_index: int, g: torch.Generator, crop: int) -> tuple[torch.Tensor, str]:
-        """One augmented ``(10, crop, crop)`` crop of a material drawn uniformly from a source, and its name."""
+    def _sample(self, source_index: int, g: torch.Generator, crop: int, choice: torch.Generator | None = None,
+                ) -> tuple[torch.Tensor, str, torch.Tensor | None, float]:
+        """One augmented crop of a material drawn uniformly from a source.
+
+        Returns ``(maps (10, crop, crop), name, stored photo (3, crop, crop) or None, roughness
+        offset to render with)``. With ``choice`` and a source with the des19 options, two uniform
+        draws from ``choice`` decide (independently) whether the sample uses the authors' stored
+        photo (``stored_photo_share``, if its strip has one: then the crop, flips and turns are
+        taken from the photo and the maps resampled to it, the same for both, and the albedo is
+        not recoloured) and whether it is rendered with the lifted roughness (``authors_share``).
+        """
         from .datasets import augment
 
         source = self.sources[source_index]
         k = randint_below(g, len(source))
-        maps, _ = augment(source.maps(k).float(), crop_size=crop, generator=g,
-                          scale_range=self.scale_range, flips=self.flips, rotations=self.rotations,
-                          albedo_gain=self.albedo_gain, albedo_saturation=self.albedo_saturation)
-        return maps, source.names[k]
+        name, photo, offset = source.names[k], None, 0.0
+        pair = None
+        if choice is not None and isinstance(source, MaterialBank) and source.authors_options:
+            u_stored, u_authors = torch.rand(2, generator=choice).tolist()
+            if source.photos[k] is not None and u_stored < source.stored_photo_share:
+                pair = source.photos[k]
+            elif u_authors < source.authors_share:
+                offset = source.roughness_offset
+        if pair is None:
+            maps, _ = augment(source.maps(k).float(), crop_size=crop, generator=g,
+                              scale_range=self.scale_range, flips=self.flips, rotations=self.rotations,
+                              albedo_gain=self.albedo_gain, albedo_saturation=self.albedo_saturation)
+            return maps, (f"{name}+authors" if offset else name), None, offset
+        maps, photo = augment(pair[0], pair[1], crop_size=crop, generator=g, scale_range=self.scale_range,
+                              flips=self.flips, rotations=self.rotations)
+        if tuple(self.albedo_gain) != (1.0, 1.0) or tuple(self.albedo_saturation) != (1.0, 1.0):
+            # The recolouring's two draws, not used (the photo shows the stored albedo), so that
+            # the later samples' draws are the same as without a stored photo.
+            torch.rand(2, generator=g)
+        return maps, f"{name}+stored", photo, 0.0
 
-    def _remix_normals(self, samples: list[torch.Tensor], names: list[str],
-                       step: int, crop: int) -> tuple[list[torch.Tensor], list[str]]:
+    def _remix_normals(self, samples: list[torch.Tensor], names: list[str], step: int, crop: int,
+                       keep: Sequence[bool]) -> tuple[list[torch.Tensor], list[str]]:
         """Flatten (``flat_normals``) or swap for another material's (``swap_normals``) the normals
-        of a random share of the samples (:func:`datasets.with_normals`). Draws come from their own
-        stream, so turning this on leaves every other draw of the step unchanged."""
+        of a random share of the samples (:func:`datasets.with_normals`), except those marked in
+        ``keep`` (stored photos, which show their own relief; their draws are made all the same).
+        Draws come from their own stream, so turning this on leaves every other draw of the step
+        unchanged."""
         from .datasets import with_normals
 
         g = step_generator(self.seed, step, self.rank, "normals")
         out_samples, out_names = [], []
-        for maps, name in zip(samples, names, strict=True):
+        for maps, name, frozen in zip(samples, names, keep, strict=True):
             u = float(torch.rand((), generator=g))
-            if u < self.flat_normals:
+            if u < self.flat_normals and not frozen:
                 maps, name = with_normals(maps, None), f"{name}+flat"
             elif u < self.flat_normals + self.swap_normals:
                 i = int(torch.multinomial(self.weights, 1, generator=g))
-                donor, donor_name = self._sample(i, g, crop)
-                maps = with_normals(maps, donor[CHANNEL_SLICES["normal"]])
-                name = f"{name}+normals:{donor_name}"
+                donor, donor_name, _, _ = self._sample(i, g, crop)
+                if not frozen:
+                    maps = with_normals(maps, donor[CHANNEL_SLICES["normal"]])
+                    name = f"{name}+normals:{donor_name}"
             out_samples.append(maps)
             out_names.append(name)
         return out_samples, out_names
 
     def render(self, part: dict[str, Any]) -> dict[str, Any]:
-        """Add the rendered photos (``image``) to a :meth:`materials` part, on its tensors' device."""
+        """Add the photos (``image``) to a :meth:`materials` part, on its tensors' device.
+
+        Items with a stored photo (``part["stored"]``) take it and are not rendered; the others
+        are rendered from their maps, with the roughness lifted by ``part["roughness_offset"]``
+        (the des19 authors' way, :func:`datasets.lift_roughness`); the maps the network learns,
+        ``svbrdf``, stay the stored ones.
+        """
+        from .datasets import lift_roughness
+
         g = step_generator(self.seed, part["step"], self.rank, "scene")
-        return {**part, "image": _render_inputs(part["svbrdf"], g, self.scenes)}
+        svbrdf = part["svbrdf"]
+        if part.get("roughness_offset") is None:
+            return {**part, "image": _render_inputs(svbrdf, g, self.scenes)}
+        offset = part["roughness_offset"].to(svbrdf.device)
+        if bool((offset > 0).any()):
+            svbrdf = lift_roughness(svbrdf, offset)
+        stored = part["stored"].to(svbrdf.device)
+        image = part["photo"].to(svbrdf.device, dtype=torch.float32).clone()
+        todo = (~stored).nonzero().flatten()
+        if todo.numel():
+            image[todo] = _render_inputs(svbrdf[todo], g, self.scenes)
+        return {**part, "image": image}
 
     def finish(self, part: Mapping[str, Any]) -> Batch:
         """Move :meth:`materials`' output to the device and render its photos there (unless a

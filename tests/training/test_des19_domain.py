@@ -1,0 +1,259 @@
+"""The des19 domain options of a ``deschaintre`` source: ``authors_share`` (photos rendered from
+the maps with the authors' roughness lift) and ``stored_photo_share`` (the authors' own renders
+of training strips as input photos).
+
+Every test writes its own tiny data (gt strips with 64² tiles, authors' renders at 32², the real
+set's 2:1 ratio); nothing here reads ../shared.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import OpenImageIO as oiio
+import pytest
+import torch
+
+from surfacenet_cli.training import config as tc
+
+GT_TILE, INPUT_TILE, CROP = 64, 32, 16
+TRAIN, VALIDATION = ("a0", "a1", "a2"), ("v0",)
+WITH_INPUT = ("a0", "a1", "v0")  # a2 has no authors' render
+
+
+def _write_png(path: Path, values: np.ndarray) -> np.ndarray:
+    codes = np.round(np.clip(values, 0, 1) * 255).astype(np.uint8)
+    spec = oiio.ImageSpec(codes.shape[1], codes.shape[0], codes.shape[2], "uint8")
+    out = oiio.ImageOutput.create(str(path))
+    assert out is not None and out.open(str(path), spec) and out.write_image(codes)
+    out.close()
+    return codes.astype(np.float64) / 255
+
+
+def make_des19(root: Path) -> dict[str, np.ndarray]:
+    """des19/gt strips, des19/input strips (5 tiles, first = the render) and a split file under
+    ``root``; returns each name's stored render tile ``(32, 32, 3)`` as read back."""
+    rng = np.random.default_rng(3)
+    (root / "des19" / "gt").mkdir(parents=True)
+    (root / "des19" / "input").mkdir(parents=True)
+    renders = {}
+    for name in TRAIN + VALIDATION:
+        strip = rng.uniform(0.05, 0.95, (GT_TILE, 4 * GT_TILE, 3))
+        n = np.concatenate([rng.uniform(-0.4, 0.4, (GT_TILE, GT_TILE, 2)), np.ones((GT_TILE, GT_TILE, 1))], -1)
+        strip[:, :GT_TILE] = (n / np.linalg.norm(n, axis=-1, keepdims=True) + 1) / 2
+        _write_png(root / "des19" / "gt" / f"{name}.png", strip)
+        if name in WITH_INPUT:
+            stored = _write_png(root / "des19" / "input" / f"{name}.png",
+                                rng.uniform(0, 1, (INPUT_TILE, 5 * INPUT_TILE, 3)))
+            renders[name] = stored[:, :INPUT_TILE]
+    split = {"validation": {"des19": list(VALIDATION)}, "train": {"des19": list(TRAIN)}, "real_holdout": []}
+    (root / "split.json").write_text(json.dumps(split))
+    return renders
+
+
+def config(root: Path, **des19) -> dict:
+    """tiny-test with a procedural pool and the des19 strips (weight 3), ``des19`` options added."""
+    source = {"type": "deschaintre", "path": "des19/gt", "weight": 3.0, "split": "des19", **des19}
+    data = {"root": str(root), "split_file": str(root / "split.json"), "real_photos": [],
+            "sources": [{"type": "procedural", "weight": 1.0, "pool_size": 2, "resolution": 32, "refresh_every": 2},
+                        source]}
+    return tc.merge(tc.preset("tiny-test"), {"crop_size": CROP, "data": data})
+
+
+def digest(*tensors: torch.Tensor) -> str:
+    h = hashlib.sha256()
+    for t in tensors:
+        h.update(t.contiguous().numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
+def stream(root: Path, **des19):
+    from surfacenet_cli.training.stream import DataStream
+
+    return DataStream(config(root, **des19), rank=0, device=torch.device("cpu"))
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory) -> tuple[Path, dict[str, np.ndarray]]:
+    root = tmp_path_factory.mktemp("des19")
+    return root, make_des19(root)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+# Batches of `config(root)` (options absent) recorded on main before the options existed:
+# step -> (sha256 prefix of svbrdf, of image, names).
+BEFORE = {
+    0: ("1d93fa2940242c1b", "fe755ee772251a68",
+        ["a0", "a2", "a2", "procedural_1844919046", "procedural_973955810", "procedural_973955810", "a0", "a1"]),
+    7: ("6afc24f79674cad7", "46610757f1e381b4",
+        ["procedural_146568846", "a1", "a1", "a0", "a2", "a2", "a0", "a1"]),
+}
+
+
+def test_options_off_give_the_batches_of_before(data):
+    root, _ = data
+    for options in ({}, {"authors_share": 0.0, "stored_photo_share": 0.0, "roughness_offset": None}):
+        s = stream(root, **options)
+        for step, (maps_hash, image_hash, names) in BEFORE.items():
+            part = s.materials(step, 8, 0)
+            assert set(part) == {"step", "svbrdf", "real", "names"}  # nothing new travels to the device
+            batch = s.finish(part)
+            assert batch.names == names
+            assert digest(batch.svbrdf) == maps_hash
+            assert digest(batch.image) == image_hash
+
+
+def test_shares_are_honoured_within_binomial_tolerance(data):
+    root, _ = data
+    s = stream(root, authors_share=0.5, stored_photo_share=0.3)
+    counts = {"with_photo": 0, "stored": 0, "rendered": 0, "lifted": 0, "other": 0}
+    for step in range(60):
+        part = s.materials(step, 16, 0)
+        for name, stored, offset in zip(part["names"], part["stored"].tolist(),
+                                        part["roughness_offset"].tolist(), strict=True):
+            base = name.split("+")[0]
+            assert base not in VALIDATION
+            assert stored == name.endswith("+stored") and (offset > 0) == name.endswith("+authors")
+            if base.startswith("procedural"):
+                assert not stored and offset == 0.0
+                continue
+            if base in WITH_INPUT:
+                counts["with_photo"] += 1
+                counts["stored"] += stored
+            else:
+                assert not stored  # a2 has no authors' render
+            if not stored:
+                counts["rendered"] += 1
+                counts["lifted"] += offset > 0
+                assert offset in (0.0, pytest.approx(0.05))  # FidelityConvention.roughness_offset
+    for hits, n, p in ((counts["stored"], counts["with_photo"], 0.3), (counts["lifted"], counts["rendered"], 0.5)):
+        assert n > 300
+        assert abs(hits / n - p) < 4 * np.sqrt(p * (1 - p) / n), (hits, n, p)
+
+
+def _find_window(photo: torch.Tensor, render: torch.Tensor):
+    """The (top, left, Geometry) under which ``photo`` (3, c, c) is a crop of ``render`` (3, h, w)."""
+    from surfacenet_cli.training.datasets import Geometry, apply_geometry
+
+    c = photo.shape[-1]
+    found = []
+    for hflip in (False, True):
+        for vflip in (False, True):
+            for turns in range(4):
+                geometry = Geometry(hflip, vflip, turns)
+                for top in range(render.shape[1] - c + 1):
+                    for left in range(render.shape[2] - c + 1):
+                        window = render[:, top:top + c, left:left + c]
+                        if torch.equal(apply_geometry(window, geometry, svbrdf=False), photo):
+                            found.append((top, left, geometry))
+    return found
+
+
+def test_stored_photos_are_the_authors_render_crops_with_the_maps_geometry(data):
+    from surfacenet_cli.training.datasets import apply_geometry
+    from surfacenet_cli.training.evaluation import resize_maps
+    from surfacenet_cli.training.materials import load_strip, stack_maps
+
+    root, renders = data
+    s = stream(root, stored_photo_share=1.0)
+    seen = set()
+    for step in range(3):
+        part = s.materials(step, 8, 0)
+        image = s.render(part)["image"]
+        for j, name in enumerate(part["names"]):
+            base = name.split("+")[0]
+            if base not in WITH_INPUT:
+                assert not bool(part["stored"][j])
+                continue
+            assert base not in VALIDATION and name.endswith("+stored") and bool(part["stored"][j])
+            assert torch.equal(image[j], part["photo"][j])  # not re-rendered
+            # Pixel-equal to the stored 8-bit render (no resampling), under one window only.
+            codes = image[j].double() * 255
+            assert float((codes - codes.round()).abs().max()) < 1e-3
+            render = torch.from_numpy(np.round(renders[base] * 255)).permute(2, 0, 1)
+            found = _find_window(codes.round(), render)
+            # One window; its geometry up to equal transforms (both flips = a half turn).
+            assert found and len({(top, left) for top, left, _ in found}) == 1
+            top, left, geometry = found[0]
+            maps = load_strip(root / "des19" / "gt" / f"{base}.png").maps
+            paired = torch.from_numpy(stack_maps(resize_maps(maps, (INPUT_TILE, INPUT_TILE)))).permute(2, 0, 1)
+            expected = apply_geometry(paired[:, top:top + CROP, left:left + CROP], geometry, svbrdf=True)
+            assert torch.equal(part["svbrdf"][j], expected)
+            seen.add(base)
+    assert seen == {"a0", "a1"}
+
+
+def test_the_lifted_render_is_the_render_of_the_lifted_maps_and_the_targets_stay_stored(data):
+    from surfacenet_cli.conventions import CHANNEL_SLICES
+    from surfacenet_cli.training.datasets import lift_roughness
+    from surfacenet_cli.training.seeding import step_generator
+    from surfacenet_cli.training.stream import _render_inputs
+
+    root, _ = data
+    rough = CHANNEL_SLICES["roughness"]
+    plain, lifted = stream(root), stream(root, authors_share=1.0)
+    for step in (0, 7):
+        before, part = plain.materials(step, 8, 0), lifted.materials(step, 8, 0)
+        assert torch.equal(part["svbrdf"], before["svbrdf"])  # targets: the stored maps, same draws
+        des19 = torch.tensor([not n.startswith("procedural") for n in part["names"]])
+        assert torch.equal(part["roughness_offset"] > 0, des19)
+        maps = lift_roughness(part["svbrdf"], part["roughness_offset"])
+        r = part["svbrdf"][:, rough].double()
+        o = part["roughness_offset"].double()[:, None, None, None]
+        torch.testing.assert_close(maps[:, rough].double(), o + (1 - o) * r, atol=1e-7, rtol=0)
+        assert torch.equal(maps[~des19], part["svbrdf"][~des19])
+        assert bool((maps[des19][:, rough] >= 0.05 - 1e-7).all())
+        expected = _render_inputs(maps, step_generator(0, step, 0, "scene"), {})
+        image = lifted.render(part)["image"]
+        assert torch.equal(image, expected)
+        assert not torch.equal(image[des19], plain.render(before)["image"][des19])  # the lift shows
+
+
+def test_loader_workers_and_device_side_rendering_give_the_same_batches(data):
+    from surfacenet_cli.training.stream import _Steps
+
+    root, _ = data
+    s = stream(root, authors_share=0.5, stored_photo_share=0.5)
+    inline = list(s.loader(3, 6, 8, 0, workers=0))
+    workers = list(s.loader(3, 6, 8, 0, workers=1))
+    # Maps made apart from the rendering (the GPU path: workers make the maps, finish renders).
+    steps = _Steps(s, 3, 6, 8, 0, render=False)
+    apart = [s.finish(steps[i]) for i in range(len(steps))]
+    assert any("+stored" in n for b in inline for n in b.names) and any("+authors" in n for b in inline for n in b.names)
+    for a, b, c in zip(inline, workers, apart, strict=True):
+        assert a.names == b.names == c.names
+        assert torch.equal(a.svbrdf, b.svbrdf) and torch.equal(a.svbrdf, c.svbrdf)
+        assert torch.equal(a.image, b.image) and torch.equal(a.image, c.image)
+
+
+def test_option_errors(data, tmp_path):
+    from surfacenet_cli.errors import DatasetError, InputError
+
+    root, _ = data
+    for options, match in (({"authors_share": 1.5}, "authors_share must be a share"),
+                           ({"stored_photo_share": -0.1}, "stored_photo_share must be a share"),
+                           ({"roughness_offset": 1.0}, "roughness_offset must be in")):
+        with pytest.raises(InputError, match=match):
+            tc.validate(config(root, **options))
+    cfg = config(root)
+    cfg["data"]["sources"][0]["authors_share"] = 0.5
+    with pytest.raises(InputError, match="only apply to a deschaintre source"):
+        tc.validate(cfg)
+    from surfacenet_cli.training.stream import DataStream
+
+    no_split = config(root, stored_photo_share=0.3)
+    no_split["data"]["split_file"] = None
+    with pytest.raises(InputError, match="needs a split file with train names"):
+        DataStream(no_split, rank=0, device=torch.device("cpu"))
+    with pytest.raises(DatasetError, match="no authors' render of a training strip"):
+        stream(root, stored_photo_share=0.3, input_path=str(tmp_path))
