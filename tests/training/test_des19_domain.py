@@ -159,11 +159,26 @@ def _find_window(photo: torch.Tensor, render: torch.Tensor):
     return found
 
 
-def test_stored_photos_are_the_authors_render_crops_with_the_maps_geometry(data):
+def _check_pair(root: Path, render: np.ndarray, name: str, photo: torch.Tensor, maps: torch.Tensor) -> None:
+    """``photo`` is pixel-equal to a crop of the stored 8-bit ``render`` (no resampling), under one
+    window, and ``maps`` are the gt maps resampled to the render (as validation pairs them) under
+    the same window, flips and turns."""
     from surfacenet_cli.training.datasets import apply_geometry
     from surfacenet_cli.training.evaluation import resize_maps
     from surfacenet_cli.training.materials import load_strip, stack_maps
 
+    codes = photo.double() * 255
+    assert float((codes - codes.round()).abs().max()) < 1e-3
+    found = _find_window(codes.round(), torch.from_numpy(np.round(render * 255)).permute(2, 0, 1))
+    # One window; its geometry up to equal transforms (both flips = a half turn).
+    assert found and len({(top, left) for top, left, _ in found}) == 1
+    top, left, geometry = found[0]
+    gt = load_strip(root / "des19" / "gt" / f"{name}.png").maps
+    paired = torch.from_numpy(stack_maps(resize_maps(gt, (INPUT_TILE, INPUT_TILE)))).permute(2, 0, 1)
+    assert torch.equal(maps, apply_geometry(paired[:, top:top + CROP, left:left + CROP], geometry, svbrdf=True))
+
+
+def test_stored_photos_are_the_authors_render_crops_with_the_maps_geometry(data):
     root, renders = data
     s = stream(root, stored_photo_share=1.0)
     seen = set()
@@ -177,18 +192,7 @@ def test_stored_photos_are_the_authors_render_crops_with_the_maps_geometry(data)
                 continue
             assert base not in VALIDATION and name.endswith("+stored") and bool(part["stored"][j])
             assert torch.equal(image[j], part["photo"][j])  # not re-rendered
-            # Pixel-equal to the stored 8-bit render (no resampling), under one window only.
-            codes = image[j].double() * 255
-            assert float((codes - codes.round()).abs().max()) < 1e-3
-            render = torch.from_numpy(np.round(renders[base] * 255)).permute(2, 0, 1)
-            found = _find_window(codes.round(), render)
-            # One window; its geometry up to equal transforms (both flips = a half turn).
-            assert found and len({(top, left) for top, left, _ in found}) == 1
-            top, left, geometry = found[0]
-            maps = load_strip(root / "des19" / "gt" / f"{base}.png").maps
-            paired = torch.from_numpy(stack_maps(resize_maps(maps, (INPUT_TILE, INPUT_TILE)))).permute(2, 0, 1)
-            expected = apply_geometry(paired[:, top:top + CROP, left:left + CROP], geometry, svbrdf=True)
-            assert torch.equal(part["svbrdf"][j], expected)
+            _check_pair(root, renders[base], base, image[j], part["svbrdf"][j])
             seen.add(base)
     assert seen == {"a0", "a1"}
 
@@ -257,3 +261,32 @@ def test_option_errors(data, tmp_path):
         DataStream(no_split, rank=0, device=torch.device("cpu"))
     with pytest.raises(DatasetError, match="no authors' render of a training strip"):
         stream(root, stored_photo_share=0.3, input_path=str(tmp_path))
+
+
+def test_stored_photo_samples_keep_their_relief_and_albedo_and_the_others_their_draws(data):
+    from surfacenet_cli.conventions import CHANNEL_SLICES
+
+    root, renders = data
+    sl = CHANNEL_SLICES["normal"]
+
+    def part(augment: dict, **des19) -> dict:
+        cfg = config(root, **des19)
+        cfg["data"]["augment"].update(augment)
+        from surfacenet_cli.training.stream import DataStream
+
+        return DataStream(tc.validate(cfg), rank=0, device=torch.device("cpu")).materials(2, 8, 0)
+
+    for augment in ({"flat_normals": 1.0}, {"albedo_gain": [0.5, 2.0], "albedo_saturation": [0.5, 1.5]}):
+        plain, stored = part(augment), part(augment, stored_photo_share=1.0)
+        assert bool(stored["stored"].any()) and not bool(stored["stored"].all())
+        for j, is_stored in enumerate(stored["stored"].tolist()):
+            if is_stored:  # the maps the photo shows, neither flattened nor recoloured
+                base = stored["names"][j].split("+")[0]
+                _check_pair(root, renders[base], base, stored["photo"][j], stored["svbrdf"][j])
+                assert stored["names"][j] == f"{base}+stored"
+            else:  # as without stored photos: the same draws
+                assert torch.equal(stored["svbrdf"][j], plain["svbrdf"][j])
+                assert stored["names"][j] == plain["names"][j]
+        if "flat_normals" in augment:
+            assert all(n.endswith("+flat") for n, s in zip(stored["names"], stored["stored"], strict=True) if not s)
+            assert bool((plain["svbrdf"][:, sl.start + 2] == 1).all())
