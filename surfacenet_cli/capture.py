@@ -86,6 +86,7 @@ from .errors import ImageWriteError, InputError, ModelError
 from .height import height_from_normals, normalise_height
 from .io import get_format, is_readable_image, read_image, remove_stale_partials, temp_path, write_map
 from .material_files import material_filename, material_maps, parse_materials, write_material
+from .multiscale import area_resize, blend_normals, check_scales, pyramid_shapes
 from .pbr import ORM_OCCLUSION, diffuse_specular_to_metal_rough, pack_orm
 from .session import Generator, finish_maps, output_affine
 from .symmetry import FLIP_COUNTS, flip_averaged
@@ -111,6 +112,7 @@ __all__ = [
     "output_folders",
     "remove_interrupted_writes",
     "tile_settings",
+    "pass_grids",
     "estimate_maps",
     "capture_image",
 ]
@@ -149,6 +151,8 @@ class CaptureOptions:
         skip_existing: skip a photo whose outputs all exist.
         materials: material files to write beside the maps (``material_files.MATERIAL_NAMES``:
             ``gltf``, ``mtlx``); they add the maps they reference (see the module docstring).
+        scales: multi-scale normals (:mod:`surfacenet_cli.multiscale`): the model also runs on the
+            photo downsampled by each scale after the first; ``(1,)``: one full-resolution pass.
     """
 
     maps: tuple[str, ...] = MAP_NAMES
@@ -163,6 +167,7 @@ class CaptureOptions:
     max_pixels: int | None = None
     skip_existing: bool = False
     materials: tuple[str, ...] = ()
+    scales: tuple[int, ...] = (1,)
 
 
 @dataclass(frozen=True)
@@ -177,7 +182,8 @@ class CaptureRecord:
         seconds: wall time spent on this input.
         error: the one-line reason when ``status == "error"``.
         width, height: photo size in pixels (0 when not read).
-        tiles: tiles run through the model.
+        tiles: tiles run through the model (all passes of a multi-scale capture).
+        scales: the passes' downsampling factors (``CaptureOptions.scales``).
     """
 
     input: str
@@ -188,6 +194,7 @@ class CaptureRecord:
     width: int = 0
     height: int = 0
     tiles: int = 0
+    scales: tuple[int, ...] = (1,)
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -199,6 +206,7 @@ class CaptureRecord:
             "width": self.width,
             "height": self.height,
             "tiles": self.tiles,
+            "scales": list(self.scales),
         }
 
 
@@ -471,10 +479,14 @@ def check_options(options: CaptureOptions) -> None:
     """Refuse settings that cannot work together, before any photo is read.
 
     Raises:
-        InputError: an unknown material file, or material files with DirectX normal maps.
+        InputError: an unknown material file, invalid scales, or material files with DirectX normal maps.
     """
     try:
         parse_materials(",".join(options.materials))
+    except ValueError as exc:
+        raise InputError(str(exc)) from None
+    try:
+        check_scales(options.scales)
     except ValueError as exc:
         raise InputError(str(exc)) from None
     if options.materials and options.normal_convention != "opengl":
@@ -606,52 +618,31 @@ def _write_all(maps: Mapping[str, np.ndarray], outputs: Mapping[str, PlannedOutp
                 temp.unlink()
 
 
-def estimate_maps(
-    generator: Generator,
-    image: np.ndarray,
-    *,
-    maps: Sequence[str] = MAP_NAMES,
-    tile: int | None = None,
-    overlap: int | None = None,
-    batch: int = 1,
-    seamless: bool = False,
-    flips: int = 1,
-    on_tile: Callable[[int, int], None] | None = None,
-) -> tuple[dict[str, np.ndarray], TileGrid]:
-    """Run the generator over one photo in tiles: the maps, in the conventions.
+def pass_grids(generator: Generator, height: int, width: int, *, maps: Sequence[str] = MAP_NAMES,
+               scales: Sequence[int] = (1,), tile: int | None = None, overlap: int | None = None,
+               seamless: bool = False) -> tuple[TileGrid, ...]:
+    """The tile grid of each pass of :func:`estimate_maps`: the full-resolution one, then one per coarser scale.
 
-    Args:
-        generator: a loaded generator.
-        image: ``(H, W, 3)`` float32 linear sRGB (as ``io.read_image`` returns it). It is
-            overwritten (preprocessed in place) to save a photo-sized copy.
-        maps: the model maps to estimate, of ``conventions.MAP_NAMES`` (others are not
-            accumulated); :func:`model_maps_for` gives those a set of output maps needs.
-        tile, overlap: see :func:`tile_settings`.
-        batch: tiles per onnxruntime call.
-        seamless: wrap-around padding (tileable maps).
-        flips: average each tile's maps over this many flipped/transposed copies
-            (:mod:`surfacenet_cli.symmetry`; 1, 2, 4 or 8, at that many times the compute).
-        on_tile: progress callback ``on_tile(done, total)``.
-
-    Returns:
-        ``({map: (H, W, C) float32}, grid)``: the maps (views of one channels-first buffer:
-        clipped to range, unit normals) and the tile grid used.
+    Coarse passes only refine the normals, so without ``"normal"`` in ``maps`` there is only
+    the full-resolution pass whatever ``scales`` says.
 
     Raises:
-        ModelError: onnxruntime failed on a tile.
-        InputError: invalid tile settings or flip count.
-        ValueError: a map that is not a model map (a derived one).
+        InputError: invalid tile settings or scales.
     """
-    if flips not in FLIP_COUNTS:
-        raise InputError(f"flips must be one of {', '.join(map(str, FLIP_COUNTS))}; got {flips}")
-    not_estimated = [name for name in maps if name not in MAPS]
-    if not_estimated:
-        raise ValueError(f"estimate_maps estimates {', '.join(MAP_NAMES)}, not {', '.join(not_estimated)}; "
-                         "derive the others with derive_maps")
-    height, width = image.shape[:2]
+    try:
+        scales = check_scales(scales)
+    except ValueError as exc:
+        raise InputError(str(exc)) from None
+    if "normal" not in maps:
+        scales = (1,)
     size, lap = tile_settings(generator, tile, overlap)
-    grid = plan_tiles(height, width, tile=size, overlap=lap, multiple_of=generator.contract.input.multiple_of,
-                      seamless=seamless)
+    return tuple(plan_tiles(h, w, tile=size, overlap=lap, multiple_of=generator.contract.input.multiple_of,
+                            seamless=seamless) for h, w in pyramid_shapes(height, width, scales))
+
+
+def _run_pass(generator: Generator, image: np.ndarray, grid: TileGrid, maps: Sequence[str], *, batch: int,
+              flips: int, on_tile: Callable[[int, int], None] | None) -> dict[str, np.ndarray]:
+    """One tiled pass over ``image`` (preprocessed in place): ``{map: (H, W, C)}`` as :func:`estimate_maps` returns."""
     channels, scale, offset = output_affine(generator.contract, maps)
     scale4, offset4 = scale[None, :, None, None], offset[None, :, None, None]
 
@@ -675,7 +666,85 @@ def estimate_maps(
     generator.preprocess(image)
     stack = tiled_inference(image, grid, flip_averaged(infer, flips, normal), out_channels=len(channels),
                             batch=batch, on_tile=on_tile)
-    return finish_maps(stack, maps), grid
+    return finish_maps(stack, maps)
+
+
+def estimate_maps(
+    generator: Generator,
+    image: np.ndarray,
+    *,
+    maps: Sequence[str] = MAP_NAMES,
+    tile: int | None = None,
+    overlap: int | None = None,
+    batch: int = 1,
+    seamless: bool = False,
+    flips: int = 1,
+    scales: Sequence[int] = (1,),
+    on_tile: Callable[[int, int], None] | None = None,
+) -> tuple[dict[str, np.ndarray], TileGrid]:
+    """Run the generator over one photo in tiles: the maps, in the conventions.
+
+    Args:
+        generator: a loaded generator.
+        image: ``(H, W, 3)`` float32 linear sRGB (as ``io.read_image`` returns it). It is
+            overwritten (preprocessed in place) to save a photo-sized copy.
+        maps: the model maps to estimate, of ``conventions.MAP_NAMES`` (others are not
+            accumulated); :func:`model_maps_for` gives those a set of output maps needs.
+        tile, overlap: see :func:`tile_settings`.
+        batch: tiles per onnxruntime call.
+        seamless: wrap-around padding (tileable maps).
+        flips: average each tile's maps over this many flipped/transposed copies
+            (:mod:`surfacenet_cli.symmetry`; 1, 2, 4 or 8, at that many times the compute).
+        scales: ``(1,)`` (one pass), or increasing integers from 1 such as ``(1, 2, 4)``: the
+            model also runs on the photo area-averaged down by each further scale, and the
+            normals of all passes are blended as a Laplacian pyramid of slopes (fine detail
+            from the full-resolution pass, coarse bands from the coarse passes; see
+            :mod:`surfacenet_cli.multiscale`). The other maps are the full-resolution pass's.
+            Without normals in ``maps`` there is one pass.
+        on_tile: progress callback ``on_tile(done, total)``, over the tiles of all passes.
+
+    Returns:
+        ``({map: (H, W, C) float32}, grid)``: the maps (views of one channels-first buffer:
+        clipped to range, unit normals) and the full-resolution pass's tile grid
+        (:func:`pass_grids` gives every pass's).
+
+    Raises:
+        ModelError: onnxruntime failed on a tile.
+        InputError: invalid tile settings, flip count or scales.
+        ValueError: a map that is not a model map (a derived one).
+    """
+    if flips not in FLIP_COUNTS:
+        raise InputError(f"flips must be one of {', '.join(map(str, FLIP_COUNTS))}; got {flips}")
+    not_estimated = [name for name in maps if name not in MAPS]
+    if not_estimated:
+        raise ValueError(f"estimate_maps estimates {', '.join(MAP_NAMES)}, not {', '.join(not_estimated)}; "
+                         "derive the others with derive_maps")
+    height, width = image.shape[:2]
+    grids = pass_grids(generator, height, width, maps=maps, scales=scales, tile=tile, overlap=overlap,
+                       seamless=seamless)
+    # The coarse photos come from the linear photo, before it is preprocessed in place: each one
+    # area-averages the previous (what a camera of lower resolution would have integrated).
+    photos: list[np.ndarray] = []
+    for grid in grids[1:]:
+        photos.append(area_resize(photos[-1] if photos else image, (grid.height, grid.width)))
+    total = sum(grid.count for grid in grids)
+
+    def progress(offset: int) -> Callable[[int, int], None] | None:
+        if on_tile is None:
+            return None
+        return lambda done, _: on_tile(offset + done, total)
+
+    out = _run_pass(generator, image, grids[0], maps, batch=batch, flips=flips, on_tile=progress(0))
+    if len(grids) > 1:
+        levels = [out["normal"]]
+        done = grids[0].count
+        for photo, grid in zip(photos, grids[1:], strict=True):
+            levels.append(_run_pass(generator, photo, grid, ("normal",), batch=batch, flips=flips,
+                                    on_tile=progress(done))["normal"])
+            done += grid.count
+        del photos
+        blend_normals(levels, wrap=seamless, out=out["normal"])
+    return out, grids[0]
 
 
 def capture_image(
@@ -715,7 +784,7 @@ def capture_image(
     try:
         model_maps, grid = estimate_maps(generator, image, maps=model_maps_for(all_maps(options)), tile=options.tile,
                                          overlap=options.overlap, batch=options.batch, seamless=options.seamless,
-                                         flips=options.flips, on_tile=on_tile)
+                                         flips=options.flips, scales=options.scales, on_tile=on_tile)
     except ModelError as exc:
         raise ModelError(f"{exc} (on {entry.source})") from None
     del image
@@ -732,7 +801,12 @@ def capture_image(
         "flips": options.flips,
         "surfacenet_version": __version__,
     }
+    grids = pass_grids(generator, height, width, maps=model_maps_for(all_maps(options)), scales=options.scales,
+                       tile=options.tile, overlap=options.overlap, seamless=options.seamless)
+    if len(grids) > 1:
+        # Only for multi-scale runs: a default run's files stay byte-identical to earlier versions'.
+        metadata["scales"] = ",".join(map(str, options.scales))
     _write_all(maps, planned, options, metadata, map_metadata, stem=entry.path.stem)
     return CaptureRecord(entry.source, "ok", outputs, time.perf_counter() - start,
-                         width=width, height=height, tiles=grid.count)
+                         width=width, height=height, tiles=sum(g.count for g in grids), scales=options.scales)
 

@@ -51,6 +51,15 @@ def _shard_option(ctx: click.Context, param: click.Parameter, value: str | None)
         raise click.BadParameter(str(exc)) from None
 
 
+def _scales_option(ctx: click.Context, param: click.Parameter, value: str) -> tuple[int, ...]:
+    from ..multiscale import parse_scales
+
+    try:
+        return parse_scales(value)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc)) from None
+
+
 def _stderr_is_terminal() -> bool:
     return sys.stderr.isatty()
 
@@ -87,6 +96,11 @@ def _one_line(source: str, message: str) -> str:
 @click.option("--flips", type=click.Choice(["1", "2", "4", "8"]), default="1", show_default=True,
               help="Average each tile's maps over this many flipped/transposed copies (N times slower; "
                    "slightly lower error).")
+@click.option("--scales", default="1", show_default=True, callback=_scales_option, metavar="1[,S...]",
+              help="Multi-scale normals: also run the model on the photo area-averaged down by each S "
+                   "(e.g. 1,2,4) and blend the normals as a pyramid (fine detail from the full-resolution "
+                   "pass, broad relief from the coarse ones); the other maps stay full resolution. For relief "
+                   "much wider than the model's training material. Costs about 1/S² more per scale.")
 @click.option("--skip-existing", is_flag=True,
               help="Skip a photo whose requested maps all exist (resume a batch). Default: replace them.")
 @click.option("--shard", callback=_shard_option, metavar="I/N",
@@ -100,8 +114,8 @@ def _one_line(source: str, message: str) -> str:
               help="Refuse photos with more pixels (default: $SURFACENET_MAX_PIXELS or 16384x16384).")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bars (errors are still printed).")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON record per input on stdout.")
-def capture(paths, output_dir, recursive, maps, workflow, materials, fmt, model, tile, overlap, batch, flips, skip_existing, shard,
-            threads, seamless, normal_convention, max_pixels, quiet, as_json) -> None:
+def capture(paths, output_dir, recursive, maps, workflow, materials, fmt, model, tile, overlap, batch, flips, scales,
+            skip_existing, shard, threads, seamless, normal_convention, max_pixels, quiet, as_json) -> None:
     """Estimate diffuse, normal, roughness and specular maps from photos of flat surfaces.
 
     PATH is an image file, a folder of images, or - to read paths from stdin (one per line).
@@ -150,7 +164,7 @@ def capture(paths, output_dir, recursive, maps, workflow, materials, fmt, model,
         return
     options = CaptureOptions(maps=select_maps(maps, workflow), fmt=fmt, output_dir=output_dir, tile=tile, overlap=overlap,
                              batch=batch, flips=int(flips), seamless=seamless, normal_convention=normal_convention,
-                             max_pixels=max_pixels, skip_existing=skip_existing, materials=materials)
+                             max_pixels=max_pixels, skip_existing=skip_existing, materials=materials, scales=scales)
     try:
         check_options(options)
     except InputError as exc:

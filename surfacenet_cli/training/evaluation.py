@@ -346,14 +346,14 @@ def _load_group(root: Path, names, group: str, lighting: str, seed: int, size: i
 
 
 def predict_maps(generator, photo: np.ndarray, *, tile: int | None = None, overlap: int | None = None,
-                 batch: int = 1, flips: int = 1) -> dict[str, np.ndarray]:
+                 batch: int = 1, flips: int = 1, scales: tuple[int, ...] = (1,)) -> dict[str, np.ndarray]:
     """Run an ONNX generator on one photo exactly as ``surfacenet capture`` does
     (:func:`surfacenet_cli.capture.estimate_maps`: same pre-processing, tiling and blending).
 
     Args:
         generator: :class:`surfacenet_cli.session.Generator` (from ``load_generator``).
         photo: ``(H, W, 3)`` sRGB-encoded in [0, 1].
-        tile, overlap, batch, flips: as for ``estimate_maps``.
+        tile, overlap, batch, flips, scales: as for ``estimate_maps``.
 
     Returns:
         ``{map: (H, W, C) float32}`` in the conventions.
@@ -362,7 +362,7 @@ def predict_maps(generator, photo: np.ndarray, *, tile: int | None = None, overl
 
     image = srgb_to_linear(np.clip(np.asarray(photo, dtype=np.float32), 0.0, 1.0)).astype(np.float32)
     maps, _ = estimate_maps(generator, image, maps=MAP_NAMES, tile=tile, overlap=overlap, batch=batch,
-                            flips=flips)
+                            flips=flips, scales=scales)
     return {name: np.array(v) for name, v in maps.items()}
 
 

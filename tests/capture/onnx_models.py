@@ -125,6 +125,26 @@ def circular_box_blur(model_input: np.ndarray, kernel: int) -> np.ndarray:
     return acc[..., [o % 3 for o in range(10)]]
 
 
+def polynomial_generator(path: Path, linear: np.ndarray, square: np.ndarray, bias: np.ndarray, *,
+                         encoding: str = "linear") -> Path:
+    """Per-pixel quadratic generator: ``maps = linear @ x + square @ x**2 + bias``, ranges declared [-1, 1].
+
+    ``linear``, ``square``: ``(10, 3)``; ``bias``: ``(10,)``. With ``encoding="linear"`` the model
+    input is ``x = 2 * photo - 1`` of the linear photo, so a zero ``square`` makes the model
+    commute with area averaging (what the multi-scale blend's exactness needs).
+    """
+    x = helper.make_tensor_value_info("image", TensorProto.FLOAT, ["N", 3, "H", "W"])
+    y = helper.make_tensor_value_info("maps", TensorProto.FLOAT, ["N", 10, "H", "W"])
+    inits = [numpy_helper.from_array(linear.astype(np.float32)[:, :, None, None], "W1"),
+             numpy_helper.from_array(square.astype(np.float32)[:, :, None, None], "W2"),
+             numpy_helper.from_array(bias.astype(np.float32), "B")]
+    nodes = [helper.make_node("Mul", ["image", "image"], ["sq"]),
+             helper.make_node("Conv", ["image", "W1", "B"], ["lin"], kernel_shape=[1, 1]),
+             helper.make_node("Conv", ["sq", "W2"], ["quad"], kernel_shape=[1, 1]),
+             helper.make_node("Add", ["lin", "quad"], ["maps"])]
+    return _save(path, nodes, [x], [y], inits, contract_json(map_range=(-1.0, 1.0), encoding=encoding))
+
+
 def wrong_channels_generator(path: Path) -> Path:
     """Outputs 8 channels while its metadata needs 10."""
     rng = np.random.default_rng(1)
@@ -144,5 +164,6 @@ def shifted_contract_json() -> str:
 
 __all__ = [
     "LOCAL_W", "LOCAL_B", "contract_json", "conv_generator", "local_generator", "local_reference",
-    "blur_weight", "blur_generator", "circular_box_blur", "wrong_channels_generator", "shifted_contract_json",
+    "blur_weight", "blur_generator", "circular_box_blur", "polynomial_generator", "wrong_channels_generator",
+    "shifted_contract_json",
 ]
