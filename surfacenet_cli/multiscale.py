@@ -21,15 +21,18 @@ The blend (normals only)
     (:func:`blend_slopes`)::
 
         R_n = G_n
-        R_k = G_k + Up_{k+1 -> k}( R_{k+1} - Down_{k -> k+1}(G_k) )
+        R_k = G_k + Up_{k+1 -> k}( B( R_{k+1} - Down_{k -> k+1}(G_k) ) )
 
     ``Down`` is the same area average that made the photos, ``Up`` bilinear interpolation (pixel
-    centres aligned, edges clamped, or wrapped around with ``seamless``). So level ``k``'s
-    detail (``G_k`` minus its own low band) is kept and its low band is replaced by the coarser
-    result: the full-resolution pass gives the fine detail, each coarser pass the band
-    below it, the coarsest pass everything below its resolution - a Laplacian pyramid whose
-    bands come from different passes. ``R_0`` is renormalised to unit normals
-    (:func:`slopes_to_normals`).
+    centres aligned, edges held, or wrapped around with ``seamless``), ``B`` the 5-tap binomial
+    blur ``[1, 4, 6, 4, 1] / 16`` on the coarse grid. So level ``k``'s detail (``G_k`` minus
+    its own low band) is kept and its low band is replaced by the coarser result: the
+    full-resolution pass gives the fine detail, each coarser pass the band below it, the
+    coarsest pass everything below its resolution - a Laplacian pyramid whose bands come from
+    different passes. ``B`` hands the coarse grid's top octave (2-4 coarse pixels) mostly back
+    to the finer pass: that is where a network's checkerboard artifacts sit, which upsampled
+    would print an 8-16 px grid on the map (measured on the shipped model: 4-5x weaker with
+    ``B``). ``R_0`` is renormalised to unit normals (:func:`slopes_to_normals`).
 
     Properties: where the passes agree (``G_{k+1} = Down(G_k)``, e.g. a per-pixel model that
     is linear in the photo, with sizes divisible by the scales) the result is the
@@ -64,9 +67,11 @@ __all__ = [
     "pyramid_shapes",
     "area_operator",
     "bilinear_operator",
+    "binomial_operator",
     "apply_operator",
     "area_resize",
     "bilinear_resize",
+    "smooth",
     "normals_to_slopes",
     "slopes_to_normals",
     "blend_slopes",
@@ -164,6 +169,15 @@ def bilinear_operator(n_in: int, n_out: int, *, wrap: bool = False) -> Operator:
     return index, weight.astype(np.float32)
 
 
+def binomial_operator(n: int, *, wrap: bool = False) -> Operator:
+    """The 5-tap binomial low-pass ``[1, 4, 6, 4, 1] / 16`` on ``n`` pixels (edges held, or wrapped)."""
+    offsets = np.arange(-2, 3)
+    index = np.arange(n)[:, None] + offsets[None, :]
+    index = np.mod(index, n) if wrap else np.clip(index, 0, n - 1)
+    weight = np.broadcast_to(np.array([1, 4, 6, 4, 1], np.float32) / 16, index.shape)
+    return index, np.ascontiguousarray(weight)
+
+
 def apply_operator(x: np.ndarray, op: Operator, axis: int) -> np.ndarray:
     """Apply a one-axis operator along ``axis`` (0 or 1) of an ``(H, W, C)`` array: a new float32 array."""
     index, weight = op
@@ -203,6 +217,12 @@ def slopes_to_normals(slopes: np.ndarray, out: np.ndarray | None = None) -> np.n
     return out
 
 
+def smooth(x: np.ndarray, *, wrap: bool = False) -> np.ndarray:
+    """Separable :func:`binomial_operator` blur of ``(H, W, C)``; float32."""
+    rows = apply_operator(x, binomial_operator(x.shape[0], wrap=wrap), 0)
+    return np.ascontiguousarray(apply_operator(rows, binomial_operator(x.shape[1], wrap=wrap), 1))
+
+
 def blend_slopes(levels: Sequence[np.ndarray], *, wrap: bool = False) -> np.ndarray:
     """Laplacian-pyramid blend of per-level slopes (module docstring): ``R_0``, float32 ``(H, W, 2)``.
 
@@ -215,6 +235,9 @@ def blend_slopes(levels: Sequence[np.ndarray], *, wrap: bool = False) -> np.ndar
     for fine in reversed(levels[:-1]):
         coarse_shape = result.shape[:2]
         residual = result - area_resize(fine, coarse_shape)
+        # Damp the coarse pass's top octave (its 2-4 px periods): a model's own checkerboard
+        # artifacts live there, and upsampled 2-4x they would print an 8-16 px grid on the map.
+        residual = smooth(residual, wrap=wrap)
         result = fine + bilinear_resize(residual, fine.shape[:2], wrap=wrap)
     return result
 

@@ -21,6 +21,7 @@ from surfacenet_cli.multiscale import (
     normals_to_slopes,
     parse_scales,
     pyramid_shapes,
+    smooth,
 )
 from surfacenet_cli.session import load_generator
 
@@ -81,6 +82,21 @@ def test_area_and_bilinear_resizing_against_float64_references():
     np.testing.assert_allclose(wrapped[0], 0.75 * 0.5 + 0.25 * 14.5, atol=1e-5)  # between the last and first
 
 
+def test_the_residual_blur_is_the_5_tap_binomial():
+    impulse = np.zeros((9, 11, 1), np.float32)
+    impulse[4, 5] = 1.0
+    taps = np.array([1, 4, 6, 4, 1]) / 16
+    expected = np.zeros((9, 11))
+    expected[2:7, 3:8] = np.outer(taps, taps)
+    np.testing.assert_allclose(smooth(impulse)[..., 0], expected, atol=1e-7)
+    corner = np.zeros((6, 6, 1), np.float32)
+    corner[0, 0] = 1.0
+    wrapped = smooth(corner, wrap=True)[..., 0]
+    assert wrapped[5, 5] == pytest.approx(taps[1] * taps[1]) and wrapped.sum() == pytest.approx(1.0)
+    held = smooth(corner)[..., 0]  # edge held: the mass beyond the edge folds back onto the corner
+    assert held[0, 0] == pytest.approx((taps[0] + taps[1] + taps[2]) ** 2) and held[5, 5] == 0
+
+
 def test_a_model_linear_in_the_photo_gives_the_full_resolution_normals_at_every_scale(tmp_path):
     generator = _linear_model(tmp_path / "linear.onnx")
     photo = np.random.default_rng(1).uniform(0, 1, size=(48, 80, 3)).astype(np.float32)
@@ -111,9 +127,9 @@ def test_a_tilt_only_the_coarse_pass_sees_comes_through_as_its_low_band(tmp_path
         normal = _estimate(generator, photo, scales)["normal"]
         coarsest = scales[-1]
         slope = normals_to_slopes(normal)
-        np.testing.assert_allclose(normal[:, : edge - 2 * coarsest], np.broadcast_to(tilted, (height, edge - 2 * coarsest, 3)),
+        np.testing.assert_allclose(normal[:, : edge - 4 * coarsest], np.broadcast_to(tilted, (height, edge - 4 * coarsest, 3)),
                                    atol=1e-6)
-        np.testing.assert_allclose(normal[:, edge + 2 * coarsest:], np.broadcast_to([0, 0, 1], (height, width - edge - 2 * coarsest, 3)),
+        np.testing.assert_allclose(normal[:, edge + 4 * coarsest:], np.broadcast_to([0, 0, 1], (height, width - edge - 4 * coarsest, 3)),
                                    atol=1e-6)
         profile = slope[..., 0]
         np.testing.assert_allclose(profile, np.broadcast_to(profile[:1], profile.shape), atol=1e-6)  # no checkerboard left
