@@ -242,16 +242,39 @@ def blend_slopes(levels: Sequence[np.ndarray], *, wrap: bool = False) -> np.ndar
     return result
 
 
+#: Output rows of the full-resolution blend step processed at a time (bounds its temporaries).
+_ROWS = 256
+
+
 def blend_normals(levels: Sequence[np.ndarray], *, wrap: bool = False, out: np.ndarray | None = None) -> np.ndarray:
     """Unit normals of all passes (full resolution first) -> blended ``(H, W, 3)`` unit normals.
 
-    ``out``: where to write them (may be ``levels[0]`` itself: it is read before being written).
-    A single level is returned unchanged (``out`` filled with it).
+    The same result as ``slopes_to_normals(blend_slopes(slopes of levels))``, but the last,
+    full-resolution step runs in bands of rows, so its temporaries beyond the fine slopes are
+    band-sized.
+
+    ``out``: where to write them (may be ``levels[0]`` itself: each band is read before it is
+    written). A single level is returned unchanged (``out`` filled with it).
     """
     if len(levels) == 1:
         if out is None:
             return levels[0]
         out[...] = levels[0]
         return out
-    slopes = blend_slopes([normals_to_slopes(n) for n in levels], wrap=wrap)
-    return slopes_to_normals(slopes, out=out)
+    fine = normals_to_slopes(levels[0])
+    height, width = fine.shape[:2]
+    coarse = blend_slopes([normals_to_slopes(n) for n in levels[1:]], wrap=wrap)
+    residual = smooth(coarse - area_resize(fine, coarse.shape[:2]), wrap=wrap)
+    del coarse
+    # Columns first, on the coarse rows (small); then the rows, band by band.
+    wide = apply_operator(residual, bilinear_operator(residual.shape[1], width, wrap=wrap), 1)
+    index, weight = bilinear_operator(residual.shape[0], height, wrap=wrap)
+    if out is None:
+        out = np.empty((height, width, 3), np.float32)
+    for r0 in range(0, height, _ROWS):
+        r1 = min(r0 + _ROWS, height)
+        band = fine[r0:r1]
+        for t in range(index.shape[1]):
+            band += wide[index[r0:r1, t]] * weight[r0:r1, t, None, None]
+        slopes_to_normals(band, out=out[r0:r1])
+    return out

@@ -194,3 +194,21 @@ def test_blend_normals_of_one_level_is_that_level():
     normal = np.random.default_rng(7).normal(size=(5, 6, 3)).astype(np.float32)
     normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
     assert blend_normals([normal]) is normal
+
+
+def test_the_banded_full_resolution_step_equals_the_whole_image_blend():
+    from surfacenet_cli.multiscale import blend_slopes, slopes_to_normals
+
+    rng = np.random.default_rng(8)
+    shapes = pyramid_shapes(600, 70, (1, 2, 4))  # over two bands of rows
+    levels = []
+    for h, w in shapes:
+        n = rng.normal(size=(h, w, 3)).astype(np.float32)
+        n[..., 2] = np.abs(n[..., 2]) + 0.5
+        levels.append(n / np.linalg.norm(n, axis=-1, keepdims=True))
+    for wrap in (False, True):
+        expected = slopes_to_normals(blend_slopes([normals_to_slopes(n) for n in levels], wrap=wrap))
+        np.testing.assert_allclose(blend_normals(levels, wrap=wrap), expected, atol=2e-6)
+        in_place = levels[0].copy()
+        blend_normals([in_place, *levels[1:]], wrap=wrap, out=in_place)
+        np.testing.assert_allclose(in_place, expected, atol=2e-6)
