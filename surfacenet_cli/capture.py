@@ -776,7 +776,7 @@ def capture_image(
     planned = planned_outputs(entry.path, options)
     outputs = {key: str(out.path) for key, out in planned.items()}
     if options.skip_existing and all(out.path.is_file() for out in planned.values()):
-        return CaptureRecord(entry.source, "skipped", outputs, time.perf_counter() - start)
+        return CaptureRecord(entry.source, "skipped", outputs, time.perf_counter() - start, scales=options.scales)
     _check_writable(options.output_dir if options.output_dir is not None else entry.path.parent, entry.source)
 
     image = read_image(entry.path, max_pixels=options.max_pixels)

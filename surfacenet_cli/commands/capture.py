@@ -176,7 +176,7 @@ def capture(paths, output_dir, recursive, maps, workflow, materials, fmt, model,
     def fail_all(message: str) -> None:
         click.echo(f"error: {message}", err=True)
         for entry in entries:
-            emit(CaptureRecord(entry.source, "error", error=message))
+            emit(CaptureRecord(entry.source, "error", error=message, scales=options.scales))
         sys.exit(1)
 
     try:
@@ -220,13 +220,13 @@ def capture(paths, output_dir, recursive, maps, workflow, materials, fmt, model,
             record = capture_image(entry, generator, options, on_tile=on_tile)
         except SurfaceNetError as exc:
             line = _one_line(entry.source, str(exc))
-            record = CaptureRecord(entry.source, "error", error=line)
+            record = CaptureRecord(entry.source, "error", error=line, scales=options.scales)
         except MemoryError:
             record = CaptureRecord(entry.source, "error", error=f"{entry.source}: out of memory "
-                                   "(try a smaller --tile or --batch, or a smaller photo)")
+                                   "(try a smaller --tile, --batch or --scales, or a smaller photo)", scales=options.scales)
         except Exception as exc:  # a bug: still one line, naming the exception type, and exit 1
             line = _one_line(entry.source, f"unexpected {type(exc).__name__}: {exc}")
-            record = CaptureRecord(entry.source, "error", error=line)
+            record = CaptureRecord(entry.source, "error", error=line, scales=options.scales)
         if record.status == "error":
             failures.append(record.error or entry.source)
             report(record.error or entry.source)
