@@ -8,8 +8,10 @@ workers when the preset has them), rendering, the generator, every loss, the dis
 real-photo stream, at their configured cadence.
 
 The steady state is measured, not the warm start: the adversarial term is on from step 0, and the
-loop is sampled at the middle of each third of the schedule (``--phases``), so a crop-size
-curriculum counts with its real mix. Validation and checkpoints are off. Per sample point: ``--warmup``
+loop is sampled at the middle of each phase of the preset's crop-size curriculum, each weighted by
+its share of the run's steps (``--phases curriculum``, the default; a preset without a curriculum
+is sampled at mid-run), so the rates are those of the whole run; ``--phases 0.2,0.5`` samples
+given fractions with equal weights. Validation and checkpoints are off. Per sample point: ``--warmup``
 untimed steps (oneDNN kernel choice for the crop size, loader start-up), then ``--steps`` timed.
 
 Printed (Markdown): per recipe the mean crop side, seconds per step, samples per second and per
@@ -52,13 +54,14 @@ def _worker(args: argparse.Namespace) -> int:
     config = load_config(preset_name=args.preset, overrides=overrides)
     total = int(config["steps"])
     out: dict = {"preset": args.preset, "phases": []}
+    points = _sample_points(config, args.phases)
     with tempfile.TemporaryDirectory(prefix="bench-pipeline-") as tmp:
         trainer = Trainer(config, tmp)
         import inspect
 
         # Versions whose loop reports per-part timings (Trainer.run(profile=True)) are profiled.
         profile = {"profile": True} if "profile" in inspect.signature(trainer.run).parameters else {}
-        for fraction in args.phases:
+        for fraction, weight in points:
             start = min(total - args.warmup - args.steps, int(fraction * total))
             trainer.step = start
             reports: list = []
@@ -68,6 +71,7 @@ def _worker(args: argparse.Namespace) -> int:
             timed_reports = [r for r in reports if r.step > start + args.warmup]
             phase = {
                 "fraction": fraction,
+                "weight": weight,
                 "seconds": [r["seconds"] for r in timed],
                 "data_seconds": [r["data_seconds"] for r in timed],
                 "crop": [int(r.get("crop", config["crop_size"])) for r in timed],
@@ -75,19 +79,35 @@ def _worker(args: argparse.Namespace) -> int:
                 "timings": [dict(getattr(r, "timings", None) or {}) for r in timed_reports],
             }
             out["phases"].append(phase)
-        out["data_cost"] = _data_cost(trainer, config, args)
+        out["data_cost"] = _data_cost(trainer, config, points, args)
         trainer.close()
     print("BENCH-JSON " + json.dumps(out))
     return 0
 
 
-def _data_cost(trainer, config: dict, args: argparse.Namespace) -> dict:
+def _sample_points(config: dict, phases: list[float] | str) -> list[tuple[float, float]]:
+    """``(fraction of the run, weight)`` points to time: the curriculum's phase midpoints weighted
+    by the phases' lengths, or the given fractions with equal weights."""
+    if phases != "curriculum":
+        return [(float(f), 1.0) for f in phases]
+    schedule = config.get("crop_schedule") or []
+    if not schedule:
+        return [(0.5, 1.0)]
+    points, start = [], 0.0
+    for phase in schedule:
+        until = float(phase.get("until", 1.0))
+        points.append(((start + until) / 2, until - start))
+        start = until
+    return points
+
+
+def _data_cost(trainer, config: dict, points: list, args: argparse.Namespace) -> dict:
     """Seconds per batch of the data stream's parts, in this process (what loader workers hide)."""
     import torch
 
     data = trainer.data
     batch, real = int(config["batch_size"]), int(config["real_batch_size"]) or int(config["batch_size"])
-    start = int(args.phases[0] * int(config["steps"]))
+    start = int(points[0][0] * int(config["steps"]))
     maps_s, render_s = [], []
     with torch.no_grad():
         data.materials(start, batch, real)  # brings the procedural pool to this step (untimed)
@@ -120,7 +140,7 @@ def _run(label: str, code_root: Path, preset: str, args: argparse.Namespace,
     env = {**os.environ, "PYTHONPATH": str(code_root)}
     cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", "--preset", preset,
            "--steps", str(args.steps), "--warmup", str(args.warmup),
-           "--phases", ",".join(str(f) for f in args.phases)]
+           "--phases", args.phases if args.phases == "curriculum" else ",".join(str(f) for f in args.phases)]
     for item in [*args.set, *(extra or [])]:
         cmd += ["--set", item]
     print(f"  running {label} ...", file=sys.stderr, flush=True)
@@ -137,23 +157,27 @@ def _run(label: str, code_root: Path, preset: str, args: argparse.Namespace,
 
 
 def summarise(result: dict) -> dict:
-    """Totals over all timed steps: seconds, samples, crop pixels, and per-part seconds."""
-    seconds = samples = pixels = 0.0
+    """Weighted totals over the sample points: per step, the points' mean seconds, samples and
+    crop pixels are weighted by the points' weights (their shares of the run)."""
+    seconds = samples = pixels = weights = 0.0
     parts: dict[str, float] = {}
-    crops = []
+    steps = 0
     data_wait = 0.0
     for phase in result["phases"]:
+        n = len(phase["seconds"])
+        w = float(phase.get("weight", 1.0)) / n
+        weights += float(phase.get("weight", 1.0))
+        steps += n
         for s, c, b, d in zip(phase["seconds"], phase["crop"], phase["batch"], phase["data_seconds"], strict=True):
-            seconds += s
-            samples += b
-            pixels += b * c * c
-            crops.append(c)
-            data_wait += d
+            seconds += w * s
+            samples += w * b
+            pixels += w * b * c * c
+            data_wait += w * d
         for timing in phase["timings"]:
             for key, value in timing.items():
                 if key != "data":  # the same reading as data_seconds, listed as waiting for data
-                    parts[key] = parts.get(key, 0.0) + value
-    return {"seconds": seconds, "samples": samples, "pixels": pixels, "steps": len(crops),
+                    parts[key] = parts.get(key, 0.0) + w * value
+    return {"seconds": seconds, "samples": samples, "pixels": pixels, "steps": steps, "weights": weights,
             "crop": (pixels / samples) ** 0.5, "parts": parts, "data_wait": data_wait,
             "data_cost": result.get("data_cost", {})}
 
@@ -167,7 +191,7 @@ def report(results: list[dict], baseline_label: str | None) -> str:
     for label, row in rows.items():
         rate = row["samples"] / row["seconds"]
         mpx = row["pixels"] / row["seconds"] / 1e6
-        line = (f"| {label} | {row['steps']} | {row['crop']:.0f} | {row['seconds'] / row['steps']:.3f} | "
+        line = (f"| {label} | {row['steps']} | {row['crop']:.0f} | {row['seconds'] / row['weights']:.3f} | "
                 f"{rate:.2f} | {rate * 3600:,.0f} | {mpx:.3f} |")
         if base:
             base_rate = base["samples"] / base["seconds"]
@@ -197,15 +221,17 @@ def main(argv: list[str] | None = None) -> int:
                         help="REV:PRESET of an older commit to run beside them ('' = none)")
     parser.add_argument("--steps", type=int, default=12, help="timed steps per sample point")
     parser.add_argument("--warmup", type=int, default=4, help="untimed steps per sample point")
-    parser.add_argument("--phases", default="0.1667,0.5,0.8333",
-                        help="schedule fractions sampled (default: the middle of each third)")
+    parser.add_argument("--phases", default="curriculum",
+                        help="'curriculum' (each crop-curriculum phase's middle, weighted by its length) "
+                             "or comma-separated run fractions (equal weights)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="config override for every recipe (e.g. data.num_workers=0)")
     parser.add_argument("--variant", action="append", default=[], metavar="NAME:KEY=VALUE[;KEY=VALUE]",
                         help="the first preset with these overrides, as one more recipe (repeatable)")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
-    args.phases = [float(f) for f in str(args.phases).split(",") if f]
+    if args.phases != "curriculum":
+        args.phases = [float(f) for f in str(args.phases).split(",") if f]
     if args.worker:
         args.preset = args.preset[0]
         return _worker(args)
@@ -224,9 +250,10 @@ def main(argv: list[str] | None = None) -> int:
             name, _, sets = variant.partition(":")
             results.append(_run(f"{presets[0]} + {name}", REPO, presets[0], args,
                                 [item for item in sets.split(";") if item]))
-    print(f"\nTraining loop throughput: {args.steps} timed steps after {args.warmup} warm-up at schedule "
-          f"fractions {', '.join(f'{f:g}' for f in args.phases)}; adversarial term on; validation and "
-          "checkpoints off.\n")
+    where = ("the middle of each crop-curriculum phase, weighted by its length" if args.phases == "curriculum"
+             else f"run fractions {', '.join(f'{f:g}' for f in args.phases)}")
+    print(f"\nTraining loop throughput: {args.steps} timed steps after {args.warmup} warm-up at {where}; "
+          "adversarial term on; validation and checkpoints off.\n")
     print(report(results, baseline_label))
     return 0
 

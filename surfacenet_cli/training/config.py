@@ -178,10 +178,10 @@ _TINY_GENERATOR = {
     "aspp_channels": 16, "aspp_rates": [2, 4, 6], "decoder_channels": [16, 8, 8],
 }
 
-#: The compact-cpu crop curriculum (:mod:`.curriculum`): 70 % of the steps at 96-128 px (mean
-#: ~118 px), 25 % at 128-192, the last 5 % at 192-256; mean crop over the run ~138 px.
+#: The compact-cpu crop curriculum (:mod:`.curriculum`): 70 % of the steps at 96 or 128 px (mean
+#: ~113 px), 25 % at 128-192, the last 5 % at 192-256; mean crop over the run ~134 px.
 _CPU_CROP_SCHEDULE = [
-    {"until": 0.7, "sizes": [96, 128], "weights": [1, 2]},
+    {"until": 0.7, "sizes": [96, 128], "weights": [1, 1]},
     {"until": 0.95, "sizes": [128, 192], "weights": [1, 1]},
     {"until": 1.0, "sizes": [192, 256], "weights": [1, 1]},
 ]
