@@ -230,7 +230,9 @@ def activate_maps(raw: Mapping[str, torch.Tensor]) -> torch.Tensor:
     """
     out = []
     for name in MAP_NAMES:
-        value = raw[name].float()
+        # Contiguous first: the channel slices of a channels-last tensor are strided, and
+        # elementwise kernels on them were ~20x slower (tanh 22 ms for a (6, 2, 128, 128) slice).
+        value = raw[name].float().contiguous()
         if name == "normal":
             xy = torch.tanh(value[:, :2])
             z = F.softplus(value[:, 2:3]) + 1e-3
