@@ -22,15 +22,23 @@ PANELS = (("flash", "normal_corr", "normal correlation (flash)"),
 
 
 def read_curve(run: Path) -> list[dict]:
-    """``[{"samples", "step", "seconds", "flash": {...}, "natural": {...}}, ...]`` of one run."""
+    """``[{"samples", "step", "seconds", "flash": {...}, "natural": {...}}, ...]`` of one run.
+
+    Samples are counted from the step the run started at (0 for a run from scratch or from
+    ``--init-from``; the resumed step for a run continued in a new folder): the first log line's
+    step minus ``log_every``. ``seconds`` sums the logged step times (one line per ``log_every``
+    steps, so it is a sample of them unless ``log_every`` is 1).
+    """
     config = json.loads((run / "config.json").read_text())
     batch = int(config["batch_size"])
+    log_every = int(config.get("log_every", 1))
     points = []
     start = None
     seconds = 0.0
     for line in (run / "metrics.jsonl").read_text().splitlines():
         record = json.loads(line)
-        start = record["step"] - 1 if start is None else start
+        # The first line is written after the run's first log_every steps.
+        start = record["step"] - log_every if start is None else start
         seconds += float(record.get("seconds", 0.0))
         validation = record.get("validation")
         if validation:

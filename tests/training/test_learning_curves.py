@@ -20,11 +20,11 @@ def load_script():
     return module
 
 
-def write_run(folder: Path, first_step: int, batch: int) -> None:
+def write_run(folder: Path, first_step: int, batch: int, log_every: int = 1) -> None:
     folder.mkdir(parents=True)
-    (folder / "config.json").write_text(json.dumps({"batch_size": batch}))
+    (folder / "config.json").write_text(json.dumps({"batch_size": batch, "log_every": log_every}))
     lines = []
-    for step in range(first_step, first_step + 6):
+    for step in range(first_step, first_step + 6 * log_every, log_every):
         record = {"step": step, "seconds": 0.5}
         if step % 3 == 0:
             record["validation"] = {light: {"all": {"normal_corr": step / 100, "rendering": 1 / step}}
@@ -48,3 +48,6 @@ def test_curves_count_samples_from_the_run_s_first_step_and_plot(tmp_path, capsy
     table = capsys.readouterr().out
     assert "| A | 18 | 3 |" in table and "| B | 20 | 4605 |" in table
     assert script.main([str(tmp_path / "missing")]) == 1
+    # Logged every 10 steps from step 10: the run started at step 0.
+    write_run(tmp_path / "c", first_step=10, batch=6, log_every=10)
+    assert [p["samples"] for p in script.read_curve(tmp_path / "c")] == [30 * 6, 60 * 6]
