@@ -23,7 +23,12 @@ candidate_args() {
     default-init) echo "--init-from $INIT" ;;                      # the default preset from 0.2.1
     default-scratch) echo "" ;;                                      # the default preset from scratch
     skips-init) echo "--init-from $INIT --set generator.encoder_skips=true" ;;  # + encoder skips
-    *) echo "unknown candidate $1 (default-init, default-scratch, skips-init)" >&2; return 1 ;;
+    # A continuation at a quarter of the learning rate: from 0.2.1's weights, 2e-4 first made
+    # every map worse (docs/training-log.md, session 6).
+    lowlr-init) echo "--init-from $INIT --set optimizer.lr=5e-5" ;;
+    skips-scratch) echo "--set generator.encoder_skips=true" ;;
+    *) echo "unknown candidate $1 (default-init, default-scratch, skips-init, lowlr-init, skips-scratch)" >&2
+       return 1 ;;
   esac
 }
 

@@ -82,12 +82,7 @@ def data(tmp_path_factory) -> tuple[Path, dict[str, np.ndarray]]:
     return root, make_des19(root)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 # Batches of `config(root)` (options absent) recorded on main before the options existed:

@@ -21,12 +21,7 @@ from surfacenet_cli.training.networks.backbone import ResNet, load_torchvision_w
 SIZES = [(256, 256), (320, 256), (264, 264)]
 
 
-@pytest.fixture(autouse=True)
-def _threads():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _check_maps(out: torch.Tensor, batch: int, h: int, w: int) -> None:
