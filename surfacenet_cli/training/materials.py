@@ -76,6 +76,7 @@ __all__ = [
     "unstack_maps",
     "downscale_maps",
     "normalize_normals",
+    "green_contradicts_height",
 ]
 
 #: Map order of the tiles in a Deschaintre strip (after the optional render tile).
@@ -467,6 +468,39 @@ def _metal_rough_maps(
     return {"diffuse": diffuse, "normal": normal_map, "roughness": rough.astype(np.float32), "specular": specular}
 
 
+#: Smallest |correlation| of a normal component with its height map's slope that the green-channel
+#: check acts on; below it (flat, noisy or unrelated height maps) the declared convention stands.
+GREEN_CHECK_MIN_CORRELATION = 0.2
+
+
+def green_contradicts_height(normal: np.ndarray, height: np.ndarray) -> bool:
+    """Whether decoded normals' y component runs against their height map while x agrees.
+
+    ``normal``: ``(H, W, 3)`` unit normals as decoded (+Y up the image); ``height``: ``(H, W)`` or
+    ``(H, W, 1)``, any scale, same size. With +Y up, a normal leans along ``(-dh/dx, +dh/drow)``:
+    x correlates with ``-dh/dx`` and y with ``+dh/drow`` (rows grow downwards). A height map may
+    be stored inverted (both correlations negative), so only their relative sign decides: opposite
+    signs, both at least :data:`GREEN_CHECK_MIN_CORRELATION` in size, mean the green channel was
+    stored in the other convention than the one the normals were decoded with (a DirectX map
+    labelled OpenGL, or the reverse). Anything weaker returns False.
+    """
+    h = np.asarray(height, dtype=np.float64)
+    h = h[..., 0] if h.ndim == 3 else h
+    n = np.asarray(normal, dtype=np.float64)
+    if h.shape != n.shape[:2]:
+        raise ValueError(f"height {h.shape} and normal {n.shape[:2]} sizes differ")
+    slope_x = -(np.roll(h, -1, axis=1) - np.roll(h, 1, axis=1))
+    slope_y = np.roll(h, -1, axis=0) - np.roll(h, 1, axis=0)
+
+    def corr(a: np.ndarray, b: np.ndarray) -> float:
+        a, b = a.ravel() - a.mean(), b.ravel() - b.mean()
+        denom = np.sqrt((a * a).sum() * (b * b).sum())
+        return float((a * b).sum() / denom) if denom > 0 else 0.0
+
+    cx, cy = corr(n[..., 0], slope_x), corr(n[..., 1], slope_y)
+    return min(abs(cx), abs(cy)) >= GREEN_CHECK_MIN_CORRELATION and cx * cy < 0
+
+
 def _load_pbr(folder: Path) -> MaterialSample:
     files = _image_files(folder)
     normal_convention, dielectric = _pbr_conventions(folder)
@@ -479,6 +513,13 @@ def _load_pbr(folder: Path) -> MaterialSample:
         roughness=_exact(files, "roughness"),
         metallic=metallic,
     )
+    height_file = _exact(files, "height")
+    if height_file is not None:
+        # material.json's convention comes from the source's file names, which some sources get
+        # wrong (e.g. DirectX maps shipped as "normal.png"); the height map settles it.
+        height = _channels(read_pixels(height_file), 1)
+        if height.shape[:2] == maps["normal"].shape[:2] and green_contradicts_height(maps["normal"], height):
+            maps["normal"] = maps["normal"] * np.array([1.0, -1.0, 1.0], dtype=np.float32)
     return MaterialSample(name=folder.name, maps=maps, source=str(folder), layout="pbr")
 
 

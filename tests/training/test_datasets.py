@@ -222,6 +222,59 @@ def test_pbr_folder_follows_material_json(tmp_path):
     np.testing.assert_allclose(sample.maps["specular"], 0.04, atol=1e-6)  # metallic ignored
 
 
+def _bumpy_height(size: int) -> tuple[np.ndarray, np.ndarray]:
+    """A smooth periodic height field (in [0, 1]) and its +Y-up unit normals, derived analytically
+    in float64: n ~ (-dh/dx, +dh/drow, 1) with x and rows in texture widths."""
+    u = (np.arange(size) + 0.5) / size
+    x, row = np.meshgrid(u, u)
+    a = 0.02
+    h = a * (np.sin(2 * np.pi * x) * np.cos(4 * np.pi * row) + 0.5 * np.sin(6 * np.pi * (x + row)))
+    dhdx = a * (2 * np.pi * np.cos(2 * np.pi * x) * np.cos(4 * np.pi * row) + 3 * np.pi * np.cos(6 * np.pi * (x + row)))
+    dhdr = a * (-4 * np.pi * np.sin(2 * np.pi * x) * np.sin(4 * np.pi * row) + 3 * np.pi * np.cos(6 * np.pi * (x + row)))
+    n = np.stack([-dhdx, dhdr, np.ones_like(h)], axis=-1)
+    return (h - h.min()) / (h.max() - h.min()), n / np.linalg.norm(n, axis=-1, keepdims=True)
+
+
+def _pbr_with_height(folder: Path, stored_normal: np.ndarray, height: np.ndarray, convention: str) -> np.ndarray:
+    rng = np.random.default_rng(9)
+    folder.mkdir()
+    size = height.shape[0]
+    write_image(folder / "basecolor.png", rng.uniform(0, 1, (size, size, 3)))
+    write_image(folder / "roughness.png", rng.uniform(0, 1, (size, size)))
+    write_image(folder / "height.png", height, bits=16)
+    (folder / "material.json").write_text(json.dumps({"normal_convention": convention, "notes": ""}))
+    return write_image(folder / "normal.png", (stored_normal + 1) / 2, bits=16)
+
+
+@pytest.mark.parametrize("label", ["OpenGL (+Y)", "DirectX (-Y)"])
+def test_pbr_green_channel_mislabelled_is_corrected_by_the_height_map(tmp_path, label):
+    height, true_normal = _bumpy_height(64)
+    # Stored in the other convention than the label says: the green channel is flipped.
+    stored = true_normal * np.array([1, -1, 1]) if label.startswith("OpenGL") else true_normal
+    _pbr_with_height(tmp_path / "m", stored, height, label)
+    assert mat.green_contradicts_height(true_normal * np.array([1, -1, 1]), height)
+    sample = mat.load_material(tmp_path / "m")
+    np.testing.assert_allclose(sample.maps["normal"], true_normal, atol=2e-4)
+
+
+@pytest.mark.parametrize("flip_height", [False, True])
+def test_pbr_correctly_labelled_normals_stand_whatever_the_height_sign(tmp_path, flip_height):
+    height, true_normal = _bumpy_height(64)
+    # An inverted height map (white = low) says nothing about the green channel alone.
+    stored = _pbr_with_height(tmp_path / "m", true_normal, 1 - height if flip_height else height, "OpenGL (+Y)")
+    sample = mat.load_material(tmp_path / "m")
+    np.testing.assert_allclose(sample.maps["normal"], decode_normal_codes(stored), atol=1e-5)
+
+
+def test_pbr_unrelated_height_map_leaves_the_label_alone(tmp_path):
+    rng = np.random.default_rng(5)
+    _, true_normal = _bumpy_height(64)
+    stored = _pbr_with_height(tmp_path / "m", true_normal * np.array([1, -1, 1]), rng.uniform(0, 1, (64, 64)),
+                              "OpenGL (+Y)")
+    sample = mat.load_material(tmp_path / "m")
+    np.testing.assert_allclose(sample.maps["normal"], decode_normal_codes(stored), atol=1e-5)
+
+
 def test_named_layout_ambientcg_dx_gloss(tmp_path):
     rng = np.random.default_rng(4)
     folder = tmp_path / "Metal_09"
