@@ -6,6 +6,7 @@ size), the flash and natural-light validation normal correlation and rendering R
 a training recipe by curves at equal budget (docs/training-log.md).
 
     python scripts/learning_curves.py runs/curves/a runs/curves/b --labels A,B -o docs/images/curves.png
+    python scripts/learning_curves.py runs/curves/a --group pbr    # one validation group's metrics
 """
 
 from __future__ import annotations
@@ -21,8 +22,11 @@ PANELS = (("flash", "normal_corr", "normal correlation (flash)"),
           ("natural", "rendering", "rendering RMSE (natural)"))
 
 
-def read_curve(run: Path) -> list[dict]:
+def read_curve(run: Path, group: str = "all") -> list[dict]:
     """``[{"samples", "step", "seconds", "flash": {...}, "natural": {...}}, ...]`` of one run.
+
+    ``group``: whose metrics each lighting's dict holds: ``all`` items or one validation group
+    (``des19``, ``pbr``); a lighting without that group is left out of the point.
 
     Samples are counted from the step the run started at (0 for a run from scratch or from
     ``--init-from``; the resumed step for a run continued in a new folder): the first log line's
@@ -44,7 +48,8 @@ def read_curve(run: Path) -> list[dict]:
         if validation:
             points.append({"samples": (record["step"] - start) * batch, "step": record["step"],
                            "seconds": seconds,
-                           **{light: validation[light]["all"] for light in ("flash", "natural") if light in validation}})
+                           **{light: validation[light][group] for light in ("flash", "natural")
+                              if group in validation.get(light, {})}})
     return points
 
 
@@ -53,6 +58,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("runs", nargs="+", type=Path, help="run folders (with metrics.jsonl and config.json)")
     parser.add_argument("--labels", default=None, help="comma-separated names, one per run")
     parser.add_argument("-o", "--out", type=Path, default=None, help="PNG to write")
+    parser.add_argument("--group", default="all", help="validation group to report: all (default), des19, pbr")
     args = parser.parse_args(argv)
     labels = args.labels.split(",") if args.labels else [run.name for run in args.runs]
     if len(labels) != len(args.runs):
@@ -60,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     curves = {}
     for label, run in zip(labels, args.runs, strict=True):
         try:
-            curves[label] = read_curve(run)
+            curves[label] = read_curve(run, args.group)
         except (OSError, json.JSONDecodeError, KeyError) as exc:
             print(f"error: {run}: cannot read its metrics ({exc})", file=sys.stderr)
             return 1
@@ -82,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
                 xs = [p["samples"] for p in points if light in p]
                 ys = [p[light][key] for p in points if light in p]
                 ax.plot(xs, ys, marker="o", label=label)
-            ax.set_title(title)
+            ax.set_title(title if args.group == "all" else f"{title}, {args.group}")
             ax.set_xlabel("samples seen in the run")
             ax.grid(alpha=0.3)
         axes.flat[0].legend()

@@ -27,7 +27,8 @@ def write_run(folder: Path, first_step: int, batch: int, log_every: int = 1) -> 
     for step in range(first_step, first_step + 6 * log_every, log_every):
         record = {"step": step, "seconds": 0.5}
         if step % 3 == 0:
-            record["validation"] = {light: {"all": {"normal_corr": step / 100, "rendering": 1 / step}}
+            record["validation"] = {light: {"all": {"normal_corr": step / 100, "rendering": 1 / step},
+                                            "pbr": {"normal_corr": -step / 100, "rendering": 2 / step}}
                                     for light in ("flash", "natural")}
         lines.append(json.dumps(record))
     (folder / "metrics.jsonl").write_text("\n".join(lines) + "\n")
@@ -51,3 +52,14 @@ def test_curves_count_samples_from_the_run_s_first_step_and_plot(tmp_path, capsy
     # Logged every 10 steps from step 10: the run started at step 0.
     write_run(tmp_path / "c", first_step=10, batch=6, log_every=10)
     assert [p["samples"] for p in script.read_curve(tmp_path / "c")] == [30 * 6, 60 * 6]
+
+
+def test_curves_of_one_validation_group(tmp_path, capsys):
+    script = load_script()
+    write_run(tmp_path / "a", first_step=1, batch=6)
+    points = script.read_curve(tmp_path / "a", "pbr")
+    assert [p["flash"]["normal_corr"] for p in points] == pytest.approx([-0.03, -0.06])
+    assert script.read_curve(tmp_path / "a", "des19") == [
+        {"samples": s, "step": t, "seconds": pytest.approx(x)} for s, t, x in ((18, 3, 1.5), (36, 6, 3.0))]
+    assert script.main([str(tmp_path / "a"), "--group", "pbr"]) == 0
+    assert "| a | 18 | 3 | -0.0300 | 0.6667 |" in capsys.readouterr().out
