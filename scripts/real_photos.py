@@ -10,7 +10,12 @@ has and that past models got wrong, per photo and as means:
   linear, chroma = (max - min) / max). Near 1 keeps the colour; well below 1 is the drift of
   saturated colours to brown or grey;
 * ``metal``: share of pixels whose specular luminance exceeds 0.25 (a metal's specular is its
-  colour; a dielectric's is about 0.04).
+  colour; a dielectric's is about 0.04);
+* ``rerender``: self-consistency, the sRGB RMSE of the photo against its maps re-rendered under
+  the co-located flash fitted to it (``training.flash_fit``, at 256 px on the long side), beside
+  ``rerender_baseline``, the same for the trivial maps (the photo as diffuse, flat normals,
+  roughness 0.5, specular 0.04), and their ratio ``rerender_ratio`` (below 1: the maps explain
+  the photo better than the baseline does). Needs torch (the ``[train]`` extra).
 
     .venv/bin/python scripts/real_photos.py models/surfacenet-compact.onnx            # holdout
     .venv/bin/python scripts/real_photos.py MODEL.onnx --all --sheets /tmp/sheets     # + relit sheets
@@ -70,6 +75,8 @@ def main() -> int:
     from surfacenet_cli import io as sio
     from surfacenet_cli.capture import estimate_maps
     from surfacenet_cli.session import load_generator
+    from surfacenet_cli.training.flash_fit import fit_flash, trivial_maps
+    from surfacenet_cli.training.materials import stack_maps
 
     root = Path(args.data)
     if args.all:
@@ -82,14 +89,19 @@ def main() -> int:
         photo = sio.read_image(path)
         maps, _ = estimate_maps(generator, photo.copy(), tile=args.tile, overlap=args.overlap)
         row = {"photo": str(path.relative_to(root)), **map_stats(photo, maps)}
+        fit, base = fit_flash(photo, stack_maps(maps)), fit_flash(photo, trivial_maps(photo))
+        row.update(rerender=fit.rmse, rerender_baseline=base.rmse, rerender_ratio=fit.rmse / max(base.rmse, 1e-9),
+                   flash=[round(v, 4) for v in fit.position])
         rows.append(row)
         print(f"{row['photo'][:44]:44s} smooth {row['smooth']:.4f} roughness {row['roughness']:.3f} "
-              f"chroma {row['chroma']:.2f} metal {row['metal']:.3f}", flush=True)
+              f"chroma {row['chroma']:.2f} metal {row['metal']:.3f} rerender {row['rerender']:.4f} "
+              f"(baseline {row['rerender_baseline']:.4f})", flush=True)
         if args.sheets:
             _sheet(maps, photo, Path(args.sheets) / f"{path.stem}.png")
-    mean = {k: float(np.mean([r[k] for r in rows])) for k in rows[0] if k != "photo"}
+    mean = {k: float(np.mean([r[k] for r in rows])) for k in rows[0] if k not in ("photo", "flash")}
     print(f"mean of {len(rows)}: smooth {mean['smooth']:.4f} roughness {mean['roughness']:.3f} "
-          f"chroma {mean['chroma']:.2f} metal {mean['metal']:.3f}")
+          f"chroma {mean['chroma']:.2f} metal {mean['metal']:.3f} rerender {mean['rerender']:.4f} "
+          f"(baseline {mean['rerender_baseline']:.4f}, ratio {mean['rerender_ratio']:.2f})")
     if args.json_out:
         Path(args.json_out).write_text(json.dumps({"mean": mean, "photos": rows}, indent=1) + "\n")
     return 0
