@@ -48,6 +48,10 @@ key                        meaning
                            every step (0 = off; e.g. 0.999 averages over ~1000 steps, after a
                            warm-up, ``GanStep.ema_decay_now``); when on,
                            validation, ``best.pt`` and exports use the average
+``ema_bn_batches``         the average's BatchNorm statistics are re-estimated for its own
+                           weights on the generator inputs of the last this many steps before
+                           every validation and checkpoint (0 = copy the trained network's,
+                           which belong to other weights and to the last ~10 batches only)
 ``schedule.*``             ``type`` constant|cosine|step, ``warmup_steps`` (linear from 0),
                            ``min_lr_ratio`` (cosine floor), ``milestones``/``gamma`` (step)
 ``data.root``              folder that relative source paths are resolved against
@@ -143,6 +147,7 @@ DEFAULTS: dict[str, Any] = {
     },
     "optimizer": {"lr": 4e-5, "d_lr": None, "betas": [0.9, 0.999], "weight_decay": 0.0, "grad_clip": 0.0},
     "ema_decay": 0.0,
+    "ema_bn_batches": 32,
     "schedule": {"type": "constant", "warmup_steps": 0, "min_lr_ratio": 0.0, "milestones": [], "gamma": 0.1},
     "data": {
         "root": "../shared/data",
@@ -367,6 +372,9 @@ def validate(config: Mapping[str, Any]) -> dict[str, Any]:
     decay = config["ema_decay"]
     if not isinstance(decay, (int, float)) or not 0 <= decay < 1:
         raise InputError(f"config ema_decay must be in [0, 1) (0 = off); got {decay!r}")
+    bn_batches = config["ema_bn_batches"]
+    if not isinstance(bn_batches, int) or isinstance(bn_batches, bool) or bn_batches < 0:
+        raise InputError(f"config ema_bn_batches must be a non-negative integer; got {bn_batches!r}")
     sources = config["data"]["sources"]
     if not isinstance(sources, list) or not sources:
         raise InputError("config data.sources must be a non-empty list of {type, path, weight}")

@@ -19,6 +19,7 @@ it picks the adversarial warm-up and the rendering loss's random stream (:mod:`.
 
 from __future__ import annotations
 
+import collections
 import copy
 import math
 import time
@@ -227,6 +228,11 @@ class GanStep:
         self.ema_decay = float(config.get("ema_decay", 0.0))
         self.ema: nn.Module | None = None
         self.ema_updates = 0
+        #: Generator inputs of the last ``ema_bn_batches`` steps (bf16: the first convolution
+        #: sees them in bf16 under autocast anyway), for the average's BatchNorm statistics.
+        self.ema_bn_batches = int(config.get("ema_bn_batches", 0))
+        self.recent_inputs: collections.deque[torch.Tensor] = collections.deque(maxlen=max(1, self.ema_bn_batches))
+        self._ema_bn_stale = False
         if self.ema_decay > 0:
             self.ema = copy.deepcopy(generator).eval().requires_grad_(False)
             if state is not None and state.get("generator_ema") is not None:
@@ -274,6 +280,8 @@ class GanStep:
         inputs = inputs.contiguous(memory_format=self.memory_format)
         with precision_ctx(self.device, self.precision):
             out = self.generator(inputs).float()
+        if self.ema is not None and self.ema_bn_batches > 0 and self.generator.training:
+            self.recent_inputs.append(inputs.detach().to(torch.bfloat16))
         return {"pred": out[:b], "pred_real": out[b:] if x_real is not None else None, "x_syn": x_syn,
                 "x_real": x_real}
 
@@ -435,13 +443,57 @@ class GanStep:
         decay = self.ema_decay_now()
         for e, p in zip(self.ema.parameters(), g.parameters(), strict=True):
             e.lerp_(p.detach(), 1.0 - decay)
-        for e, b in zip(self.ema.buffers(), g.buffers(), strict=True):
-            e.copy_(b)
+        if self.ema_bn_batches > 0:
+            self._ema_bn_stale = True
+        else:
+            for e, b in zip(self.ema.buffers(), g.buffers(), strict=True):
+                e.copy_(b)
         self.ema_updates += 1
 
+    @torch.no_grad()
+    def refresh_ema_statistics(self) -> bool:
+        """Re-estimate the weight average's BatchNorm statistics for its own weights (``ema_bn_batches``).
+
+        The trained network's running statistics belong to its current weights and, at momentum
+        0.1, to its last ~10 batches; under averaged weights the activations have other
+        statistics, and validation and exports of the average with copied ones were measurably
+        worse (docs/training-log.md, session 7). This resets them and runs the average in training
+        mode over the remembered inputs of the last steps, each batch weighted equally (momentum
+        ``None``, as ``torch.optim.swa_utils.update_bn``), under the step's precision, leaving
+        every random stream untouched. Returns whether it ran (it does only when the statistics
+        are stale and inputs are remembered, e.g. not right after resuming, where the
+        checkpoint's refreshed statistics stand).
+        """
+        if self.ema is None or self.ema_bn_batches <= 0 or not self._ema_bn_stale or not self.recent_inputs:
+            return False
+        norms = [m for m in self.ema.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+        momenta = [m.momentum for m in norms]
+        for m in norms:
+            m.reset_running_stats()
+            m.momentum = None
+        devices = []
+        if self.device.type == "cuda":
+            devices = [self.device.index if self.device.index is not None else torch.cuda.current_device()]
+        with torch.random.fork_rng(devices=devices, enabled=True):
+            self.ema.train()
+            try:
+                for inputs in self.recent_inputs:
+                    with precision_ctx(self.device, self.precision):
+                        self.ema(inputs.to(torch.float32))
+            finally:
+                self.ema.eval()
+                for m, momentum in zip(norms, momenta, strict=True):
+                    m.momentum = momentum
+        self._ema_bn_stale = False
+        return True
+
     def inference_generator(self) -> nn.Module:
-        """The generator that validation and exports use: the weight average when ``ema_decay`` > 0."""
-        return self.ema if self.ema is not None else ddp.unwrap(self.generator)
+        """The generator that validation and exports use: the weight average when ``ema_decay`` > 0
+        (its BatchNorm statistics refreshed first, :meth:`refresh_ema_statistics`)."""
+        if self.ema is not None:
+            self.refresh_ema_statistics()
+            return self.ema
+        return ddp.unwrap(self.generator)
 
     # -------------------------------------------------------------------- checkpoints
 
@@ -450,6 +502,7 @@ class GanStep:
         (:mod:`surfacenet_cli.training.checkpoint`; the loop adds step, RNG, config, metrics)."""
         g = ddp.unwrap(self.generator)
         d = ddp.unwrap(self.discriminator) if self.discriminator is not None else None
+        self.refresh_ema_statistics()
         return {
             "generator": g.state_dict(),
             "generator_ema": None if self.ema is None else self.ema.state_dict(),

@@ -705,7 +705,8 @@ def test_normal_remixing_changes_only_the_normals_of_the_chosen_share():
 
 def test_weight_average_follows_the_float64_recurrence(tmp_path):
     decay = 0.6
-    trainer = Trainer(tiny(steps=40, ema_decay=decay, loss={"adversarial": False}), tmp_path / "run")
+    # ema_bn_batches 0: the average's BatchNorm statistics are the trained network's, copied.
+    trainer = Trainer(tiny(steps=40, ema_decay=decay, ema_bn_batches=0, loss={"adversarial": False}), tmp_path / "run")
     expected = {k: v.detach().double().clone() for k, v in trainer.generator.state_dict().items()}
     for step in range(40):
         trainer.train_step(trainer.data.batch(step, 2, 2))
@@ -722,6 +723,53 @@ def test_weight_average_follows_the_float64_recurrence(tmp_path):
     assert trainer.ema_updates == 40 and trainer.ema_decay_now() == decay
     # The average lags the weights.
     assert any(not torch.equal(v, trainer.generator.state_dict()[k]) for k, v in got.items())
+
+
+def test_weight_average_statistics_are_its_own_on_the_last_inputs(tmp_path):
+    import copy
+
+    keep = 3
+    trainer = Trainer(tiny(steps=8, ema_decay=0.6, ema_bn_batches=keep), tmp_path / "run")
+    gan = trainer.gan
+    inputs = []
+    for step in range(5):
+        batch = trainer.data.batch(step, 2, 2)
+        trainer.train_step(batch)
+        with_real = gan.adversarial_active(step) and batch.real is not None
+        inputs.append((torch.cat([batch.image, batch.real]) if with_real else batch.image) * 2 - 1)
+    assert len(gan.recent_inputs) == keep
+    ema_weights = {k: v.clone() for k, v in gan.ema.state_dict().items()}
+    rng = torch.get_rng_state()
+    # Reference, in float64: every BatchNorm's running mean / variance is the equally weighted
+    # mean of its per-batch statistics over the last `keep` inputs, in training mode.
+    ref = copy.deepcopy(gan.ema).double().train()
+    seen: dict[str, list[tuple[torch.Tensor, torch.Tensor]]] = {}
+    hooks = [m.register_forward_hook(lambda mod, args, out, name=name: seen.setdefault(name, []).append(
+                 (args[0].mean((0, 2, 3)), args[0].var((0, 2, 3), unbiased=True))))
+             for name, m in ref.named_modules() if isinstance(m, torch.nn.BatchNorm2d)]
+    with torch.no_grad():
+        for x in inputs[-keep:]:
+            ref(x.to(torch.bfloat16).double())
+    for h in hooks:
+        h.remove()
+    g = trainer.inference_generator()   # refreshes (precision fp32 in tiny-test)
+    assert g is gan.ema and not g.training
+    assert torch.equal(torch.get_rng_state(), rng)
+    state = g.state_dict()
+    for name, stats in seen.items():
+        mean = torch.stack([m for m, _ in stats]).mean(0)
+        var = torch.stack([v for _, v in stats]).mean(0)
+        torch.testing.assert_close(state[f"{name}.running_mean"].double(), mean, atol=1e-4, rtol=1e-4)
+        torch.testing.assert_close(state[f"{name}.running_var"].double(), var, atol=1e-4, rtol=1e-3)
+    # Weights untouched, momentum restored, nothing to do until the next step.
+    assert all(torch.equal(state[k], v) for k, v in ema_weights.items() if "running" not in k and "tracked" not in k)
+    assert all(m.momentum == 0.1 for m in g.modules() if isinstance(m, torch.nn.BatchNorm2d))
+    assert not gan.refresh_ema_statistics()
+    # They are not the trained network's.
+    live = trainer.generator.state_dict()
+    assert any(not torch.allclose(state[k], live[k]) for k in state if k.endswith("running_var"))
+    with pytest.raises(InputError, match="ema_bn_batches"):
+        tc.load_config(preset_name="tiny-test", overrides=["ema_bn_batches=-1"])
 
 
 def test_weight_average_is_checkpointed_resumed_and_exported(tmp_path):
