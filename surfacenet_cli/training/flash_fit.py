@@ -20,11 +20,13 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from ..conventions import CHANNEL_SLICES
+from .materials import downscale_maps
 from .photo import linear_to_srgb
 from .render import render
-from .scenes import Scene, camera_distance
+from .scenes import Scene, camera_distance, flash_scene
 
 __all__ = ["FlashFit", "fit_flash", "trivial_maps", "downsample_maps"]
 
@@ -57,26 +59,26 @@ class FlashFit:
     size: tuple[int, int]
 
 
-def _area_resize(image: np.ndarray, longest: int) -> np.ndarray:
-    """``(H, W, C)`` -> box-filtered to at most ``longest`` pixels on the long side (whole factors)."""
-    h, w = image.shape[:2]
-    factor = max(1, int(np.ceil(max(h, w) / longest)))
-    if factor == 1:
-        return image
-    hh, ww = h // factor, w // factor
-    cropped = image[: hh * factor, : ww * factor]
-    return cropped.reshape(hh, factor, ww, factor, -1).mean(axis=(1, 3))
+def _box_factor(shape: tuple[int, ...], longest: int) -> int:
+    """The whole box-filter factor that brings ``shape``'s long side to at most ``longest``."""
+    return max(1, math.ceil(max(shape[:2]) / longest))
+
+
+def _box(image: np.ndarray, factor: int) -> np.ndarray:
+    """``(H, W, C)`` box-filtered by ``factor`` (:func:`.materials.downscale_maps`, no renormalising)."""
+    return downscale_maps({"values": np.asarray(image, dtype=np.float32)}, factor)["values"]
 
 
 def downsample_maps(maps: np.ndarray, longest: int) -> np.ndarray:
-    """``(H, W, 10)`` stacked maps box-filtered like :func:`_area_resize`, normals renormalised.
+    """``(H, W, 10)`` stacked maps box-filtered by a whole factor to at most ``longest`` pixels on
+    the long side, normals renormalised.
 
     The normals a box filter averages away would have spread the specular lobe: the roughness
     grows by Toksvig's estimate of their spread (the averaged normal's length ``L`` gives a slope
     variance ``(1 - L) / L``, added to GGX's ``alpha² = roughness⁴``), so the smaller maps render
     about as the mean of the larger ones does instead of with a sharp false highlight.
     """
-    out = _area_resize(np.asarray(maps, dtype=np.float64), longest)
+    out = _box(maps, _box_factor(maps.shape, longest)).astype(np.float64)
     sl, rl = CHANNEL_SLICES["normal"], CHANNEL_SLICES["roughness"]
     n = out[..., sl]
     length = np.linalg.norm(n, axis=-1, keepdims=True).clip(1e-12, 1.0)
@@ -101,34 +103,19 @@ def trivial_maps(photo_linear: np.ndarray) -> np.ndarray:
 def _brightest_spot(photo: np.ndarray) -> tuple[float, float]:
     """Image-unit ``(x, y)`` of the centroid of the brightest 1 % of a blurred ``(H, W, 3)`` photo."""
     h, w = photo.shape[:2]
-    luma = photo.mean(axis=2)
     k = max(1, min(h, w) // 16)
-    # Box blur by cumulative sums (edges replicated): highlights are found, specks are not.
-    padded = np.pad(luma, k, mode="edge")
-    c = padded.cumsum(0).cumsum(1)
-    c = np.pad(c, ((1, 0), (1, 0)))
-    blur = (c[2 * k + 1:, 2 * k + 1:] - c[:-2 * k - 1, 2 * k + 1:] - c[2 * k + 1:, :-2 * k - 1]
-            + c[:-2 * k - 1, :-2 * k - 1]) / (2 * k + 1) ** 2
-    top = blur >= np.quantile(blur, 0.99)
-    rows, cols = np.nonzero(top)
+    luma = torch.from_numpy(np.ascontiguousarray(photo.mean(axis=2), dtype=np.float32))[None, None]
+    # A box blur (edges replicated): highlights are found, specks are not.
+    blur = F.avg_pool2d(F.pad(luma, (k, k, k, k), mode="replicate"), 2 * k + 1, stride=1)[0, 0].numpy()
+    rows, cols = np.nonzero(blur >= np.quantile(blur, 0.99))
     pitch = 2.0 / max(h, w)
     return float((cols.mean() - (w - 1) / 2) * pitch), float(-(rows.mean() - (h - 1) / 2) * pitch)
 
 
 def _scenes(position: torch.Tensor) -> Scene:
-    """Unit-intensity flashes co-located with the camera at ``position`` ``(B, 3)``."""
-    b = position.shape[0]
-    axis = torch.zeros(b, 1, 3, dtype=position.dtype)
-    axis[..., 2] = -1.0
-    return Scene(
-        camera=position,
-        light_pos=position[:, None, :],
-        light_intensity=torch.ones(b, 1, 3, dtype=position.dtype),
-        light_axis=axis,
-        light_exponent=torch.zeros(b, 1, dtype=position.dtype),
-        dir_direction=torch.zeros(b, 0, 3, dtype=position.dtype),
-        dir_irradiance=torch.zeros(b, 0, 3, dtype=position.dtype),
-    )
+    """Unit-intensity point flashes co-located with cameras at ``position`` ``(B, 3)`` (height z)."""
+    fov = torch.rad2deg(2 * torch.atan(1 / position[:, 2]))
+    return flash_scene(position.shape[0], camera_xy=position[:, :2], fov_deg=fov, intensity=1.0)
 
 
 def _residual(maps: torch.Tensor, photo: torch.Tensor, position: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -161,7 +148,7 @@ def fit_flash(photo_linear: np.ndarray, maps: np.ndarray, *, longest: int = 256,
         raise ValueError(f"photo must be (H, W, 3), got {photo_linear.shape}")
     if maps.shape != (*photo_linear.shape[:2], 10):
         raise ValueError(f"maps must be (H, W, 10) like the photo {photo_linear.shape[:2]}, got {maps.shape}")
-    photo_small = _area_resize(photo_linear.astype(np.float64), longest).astype(np.float32)
+    photo_small = _box(photo_linear, _box_factor(photo_linear.shape, longest))
     maps_small = downsample_maps(maps, longest)
     photo_t = torch.from_numpy(np.ascontiguousarray(photo_small.transpose(2, 0, 1)))[None]
     maps_t = torch.from_numpy(np.ascontiguousarray(maps_small.transpose(2, 0, 1)))[None]
