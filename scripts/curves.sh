@@ -27,7 +27,10 @@ candidate_args() {
     # every map worse (docs/training-log.md, session 6).
     lowlr-init) echo "--init-from $INIT --set optimizer.lr=5e-5" ;;
     skips-scratch) echo "--set generator.encoder_skips=true" ;;
-    *) echo "unknown candidate $1 (default-init, default-scratch, skips-init, lowlr-init, skips-scratch)" >&2
+    # Light-offset input channels, branched from the long run's weights ($BRANCH: its last.pt, the
+    # weight average with its own BatchNorm statistics): the same function at step 0.
+    light-branch) echo "--init-from ${BRANCH:-runs/curves/default-init/last.pt} --set generator.light_channels=3" ;;
+    *) echo "unknown candidate $1 (default-init, default-scratch, skips-init, lowlr-init, skips-scratch, light-branch)" >&2
        return 1 ;;
   esac
 }

@@ -85,6 +85,7 @@ from .conventions import (
 from .errors import ImageWriteError, InputError, ModelError
 from .height import height_from_normals, normalise_height
 from .io import get_format, is_readable_image, read_image, remove_stale_partials, temp_path, write_map
+from .light import FlashEstimate, estimate_flash, light_channels
 from .material_files import material_filename, material_maps, parse_materials, write_material
 from .multiscale import area_resize, blend_normals, check_scales, pyramid_shapes
 from .pbr import ORM_OCCLUSION, diffuse_specular_to_metal_rough, pack_orm
@@ -153,6 +154,9 @@ class CaptureOptions:
             ``gltf``, ``mtlx``); they add the maps they reference (see the module docstring).
         scales: multi-scale normals (:mod:`surfacenet_cli.multiscale`): the model also runs on the
             photo downsampled by each scale after the first; ``(1,)``: one full-resolution pass.
+        light: for models with light channels: ``auto`` finds the photo's flash
+            (:func:`surfacenet_cli.light.estimate_flash`), ``none`` tells the model the light is
+            unknown (for photos under other light, or when the estimate is wrong).
     """
 
     maps: tuple[str, ...] = MAP_NAMES
@@ -168,6 +172,11 @@ class CaptureOptions:
     skip_existing: bool = False
     materials: tuple[str, ...] = ()
     scales: tuple[int, ...] = (1,)
+    light: str = "auto"
+
+
+#: ``CaptureOptions.light``: how a model with light channels learns where the flash is.
+LIGHT_MODES: tuple[str, ...] = ("auto", "none")
 
 
 @dataclass(frozen=True)
@@ -184,6 +193,9 @@ class CaptureRecord:
         width, height: photo size in pixels (0 when not read).
         tiles: tiles run through the model (all passes of a multi-scale capture).
         scales: the passes' downsampling factors (``CaptureOptions.scales``).
+        flash: where the model was told the flash is, ``{x, y, height, confidence}`` in pixels
+            (:class:`surfacenet_cli.light.FlashEstimate`); ``None`` when no flash was found or
+            the model takes no light channels.
     """
 
     input: str
@@ -195,6 +207,7 @@ class CaptureRecord:
     height: int = 0
     tiles: int = 0
     scales: tuple[int, ...] = (1,)
+    flash: Mapping[str, float] | None = None
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -207,6 +220,7 @@ class CaptureRecord:
             "height": self.height,
             "tiles": self.tiles,
             "scales": list(self.scales),
+            "flash": None if self.flash is None else dict(self.flash),
         }
 
 
@@ -489,6 +503,8 @@ def check_options(options: CaptureOptions) -> None:
         check_scales(options.scales)
     except ValueError as exc:
         raise InputError(str(exc)) from None
+    if options.light not in LIGHT_MODES:
+        raise InputError(f"light must be one of {', '.join(LIGHT_MODES)}, got {options.light!r}")
     if options.materials and options.normal_convention != "opengl":
         raise InputError("--material needs OpenGL normal maps (+Y up), the convention glTF and MaterialX read; "
                          f"drop --normal-convention {options.normal_convention}")
@@ -664,7 +680,8 @@ def _run_pass(generator: Generator, image: np.ndarray, grid: TileGrid, maps: Seq
         start = sum(MAPS[name].channels for name in MAP_NAMES[:MAP_NAMES.index("normal")] if name in maps)
         normal = slice(start, start + MAPS["normal"].channels)
     generator.preprocess(image)
-    stack = tiled_inference(image, grid, flip_averaged(infer, flips, normal), out_channels=len(channels),
+    vector = slice(3, 5) if generator.contract.input.light_channels else None
+    stack = tiled_inference(image, grid, flip_averaged(infer, flips, normal, vector), out_channels=len(channels),
                             batch=batch, on_tile=on_tile)
     return finish_maps(stack, maps)
 
@@ -681,6 +698,7 @@ def estimate_maps(
     flips: int = 1,
     scales: Sequence[int] = (1,),
     on_tile: Callable[[int, int], None] | None = None,
+    flash: FlashEstimate | str | None = "auto",
 ) -> tuple[dict[str, np.ndarray], TileGrid]:
     """Run the generator over one photo in tiles: the maps, in the conventions.
 
@@ -702,6 +720,9 @@ def estimate_maps(
             :mod:`surfacenet_cli.multiscale`). The other maps are the full-resolution pass's.
             Without normals in ``maps`` there is one pass.
         on_tile: progress callback ``on_tile(done, total)``, over the tiles of all passes.
+        flash: for a model with light channels (:mod:`surfacenet_cli.light`), where the photo's
+            flash is: ``"auto"`` estimates it (:func:`light.estimate_flash`), ``None`` gives the
+            model "light unknown"; ignored by models without them.
 
     Returns:
         ``({map: (H, W, C) float32}, grid)``: the maps (views of one channels-first buffer:
@@ -722,6 +743,17 @@ def estimate_maps(
     height, width = image.shape[:2]
     grids = pass_grids(generator, height, width, maps=maps, scales=scales, tile=tile, overlap=overlap,
                        seamless=seamless)
+    if generator.contract.input.light_channels:
+        if isinstance(flash, str):
+            if flash != "auto":
+                raise InputError(f"flash must be 'auto', None or a FlashEstimate, got {flash!r}")
+            flash = estimate_flash(image)
+        # The light channels travel with the photo through the tiling and the coarse passes
+        # (they are linear in the pixel position, so area averaging keeps them exact).
+        stacked = np.empty((height, width, 3 + generator.contract.input.light_channels), np.float32)
+        stacked[..., :3] = image
+        stacked[..., 3:] = light_channels(height, width, flash)
+        image = stacked
     # The coarse photos come from the linear photo, before it is preprocessed in place: each one
     # area-averages the previous (what a camera of lower resolution would have integrated).
     photos: list[np.ndarray] = []
@@ -781,10 +813,13 @@ def capture_image(
 
     image = read_image(entry.path, max_pixels=options.max_pixels)
     height, width = image.shape[:2]
+    flash = None
+    if generator.contract.input.light_channels and options.light == "auto":
+        flash = estimate_flash(image)
     try:
         model_maps, grid = estimate_maps(generator, image, maps=model_maps_for(all_maps(options)), tile=options.tile,
                                          overlap=options.overlap, batch=options.batch, seamless=options.seamless,
-                                         flips=options.flips, scales=options.scales, on_tile=on_tile)
+                                         flips=options.flips, scales=options.scales, on_tile=on_tile, flash=flash)
     except ModelError as exc:
         raise ModelError(f"{exc} (on {entry.source})") from None
     del image
@@ -806,7 +841,14 @@ def capture_image(
     if len(grids) > 1:
         # Only for multi-scale runs: a default run's files stay byte-identical to earlier versions'.
         metadata["scales"] = ",".join(map(str, options.scales))
+    found = None
+    if generator.contract.input.light_channels:
+        found = None if flash is None else {k: round(float(v), 2) for k, v in
+                                            (("x", flash.x), ("y", flash.y), ("height", flash.height),
+                                             ("confidence", flash.confidence))}
+        metadata["flash"] = "none" if found is None else ",".join(f"{k}={v}" for k, v in found.items())
     _write_all(maps, planned, options, metadata, map_metadata, stem=entry.path.stem)
     return CaptureRecord(entry.source, "ok", outputs, time.perf_counter() - start,
-                         width=width, height=height, tiles=sum(g.count for g in grids), scales=options.scales)
+                         width=width, height=height, tiles=sum(g.count for g in grids), scales=options.scales,
+                         flash=found)
 

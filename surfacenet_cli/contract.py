@@ -9,7 +9,9 @@ JSON object (schema version :data:`SCHEMA_VERSION`)::
       "input": {"name": "image", "layout": "NCHW", "channels": 3,
                 "encoding": "srgb",          # "srgb" (photo as stored) or "linear"
                 "range": [-1.0, 1.0],        # [0, 1] photo values are mapped affinely onto this
-                "multiple_of": 8},           # H and W must be multiples of this
+                "multiple_of": 8,            # H and W must be multiples of this
+                "light": "flash-offset"},    # optional: 3 more input channels after the photo's,
+                                             # surfacenet_cli.light's encoding (channels is then 6)
       "output": {"name": "maps", "layout": "NCHW",
                  "maps": {"diffuse":   {"channels": [0, 3],  "range": [0, 1]},
                           "normal":    {"channels": [3, 6],  "range": [-1, 1]},
@@ -59,6 +61,13 @@ class InputSpec:
     range: tuple[float, float] = (-1.0, 1.0)
     multiple_of: int = 8
     channels: int = 3
+    #: the encoding of the input channels after the photo's (``light.LIGHT_ENCODING``), or None.
+    light: str | None = None
+
+    @property
+    def light_channels(self) -> int:
+        """Input channels after the photo's 3 (0 without light channels)."""
+        return self.channels - 3
 
 
 @dataclass(frozen=True)
@@ -102,6 +111,7 @@ class ModelContract:
                     "encoding": self.input.encoding,
                     "range": list(self.input.range),
                     "multiple_of": self.input.multiple_of,
+                    **({"light": self.input.light} if self.input.light else {}),
                 },
                 "output": {
                     "name": self.output_name,
@@ -126,9 +136,12 @@ def default_contract(
     tile_size: int = 256,
     tile_overlap: int = 64,
     extras: Mapping[str, Any] | None = None,
+    light: str | None = None,
 ) -> ModelContract:
-    """The contract of a generator that outputs the conventional 10-channel stack."""
+    """The contract of a generator that outputs the conventional 10-channel stack (and takes the
+    light-offset channels after the photo's where ``light`` names their encoding)."""
     from .conventions import CHANNEL_SLICES
+    from .light import LIGHT_CHANNELS
 
     maps = {
         map_name: OutputMapSpec(sl.start, sl.stop, MAPS[map_name].value_range)
@@ -137,7 +150,8 @@ def default_contract(
     return ModelContract(
         name=name,
         version=version,
-        input=InputSpec(name=input_name, range=input_range),
+        input=InputSpec(name=input_name, range=input_range, light=light,
+                        channels=3 + (LIGHT_CHANNELS if light else 0)),
         output_name=output_name,
         maps=maps,
         tile_size=tile_size,
@@ -183,9 +197,18 @@ def parse_contract(text: str | None) -> ModelContract:
             range=_pair(inp.get("range", [0, 1]), "input range"),
             multiple_of=int(inp.get("multiple_of", 1)),
             channels=int(inp.get("channels", 3)),
+            light=inp.get("light"),
         )
-        if input_spec.channels != 3:
+        if input_spec.light is None and input_spec.channels != 3:
             raise ModelError(f"input must have 3 channels, got {input_spec.channels}")
+        if input_spec.light is not None:
+            from .light import LIGHT_CHANNELS, LIGHT_ENCODING
+
+            if input_spec.light != LIGHT_ENCODING:
+                raise ModelError(f"input light encoding {input_spec.light!r} is unknown; valid: {LIGHT_ENCODING!r}")
+            if input_spec.channels != 3 + LIGHT_CHANNELS:
+                raise ModelError(f"input with {LIGHT_ENCODING!r} light channels must have {3 + LIGHT_CHANNELS} "
+                                 f"channels, got {input_spec.channels}")
         if input_spec.multiple_of < 1:
             raise ModelError("input multiple_of must be >= 1")
         maps: dict[str, OutputMapSpec] = {}

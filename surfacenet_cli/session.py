@@ -174,16 +174,17 @@ class Generator:
 
         Args:
             image: ``(H, W, 3)`` float32 linear sRGB (as :func:`surfacenet_cli.io.read_image`
-                returns it). Overwritten.
+                returns it), or ``(H, W, 3 + L)`` with the light channels after the photo's
+                (:mod:`surfacenet_cli.light`), which are left as they are. Overwritten.
 
         Returns:
-            ``image``, now clipped to [0, 1], encoded as the contract says (sRGB or linear) and
-            mapped affinely from [0, 1] onto the contract's input range.
+            ``image``, its photo channels now clipped to [0, 1], encoded as the contract says
+            (sRGB or linear) and mapped affinely from [0, 1] onto the contract's input range.
         """
         lo, hi = self.contract.input.range
         srgb = self.contract.input.encoding == "srgb"
         for r0 in range(0, image.shape[0], _ROW_CHUNK):
-            rows = image[r0: r0 + _ROW_CHUNK]
+            rows = image[r0: r0 + _ROW_CHUNK, :, :3]
             np.clip(rows, 0.0, 1.0, out=rows)
             if srgb:
                 rows[...] = linear_to_srgb(rows)
@@ -192,7 +193,8 @@ class Generator:
         return image
 
     def infer(self, batch: np.ndarray) -> np.ndarray:
-        """Run the model: ``(B, 3, h, w)`` float32 in the input domain -> ``(B, K, h, w)`` raw output."""
+        """Run the model: ``(B, C, h, w)`` float32 in the input domain (``C`` the contract's input
+        channels) -> ``(B, K, h, w)`` raw output."""
         (out,) = self.session.run([self.contract.output_name], {self.contract.input.name: batch})
         return out
 

@@ -63,9 +63,10 @@ def symmetries(count: int) -> tuple[GridSymmetry, ...]:
     return _ORDER[:count]
 
 
-def apply(batch: np.ndarray, sym: GridSymmetry) -> np.ndarray:
+def apply(batch: np.ndarray, sym: GridSymmetry, vector: slice | None = None) -> np.ndarray:
     """``sym`` applied to the pixel grid of ``(B, C, H, W)``; a contiguous copy (``(B, C, W, H)``
-    when transposed)."""
+    when transposed). ``vector``: channels of an input ``(x, y)`` vector in the normals' frame
+    (the light-offset channels of :mod:`surfacenet_cli.light`), turned with the image as normals are."""
     out = batch
     if sym.transpose:
         out = out.swapaxes(-1, -2)
@@ -73,7 +74,18 @@ def apply(batch: np.ndarray, sym: GridSymmetry) -> np.ndarray:
         out = out[..., ::-1]
     if sym.vflip:
         out = out[..., ::-1, :]
-    return np.ascontiguousarray(out)
+    out = np.ascontiguousarray(out) if vector is None else np.array(out, dtype=batch.dtype, order="C")
+    if vector is not None:
+        vx, vy = vector.start, vector.start + 1
+        if sym.transpose:
+            x = out[:, vx].copy()
+            out[:, vx] = -out[:, vy]
+            out[:, vy] = -x
+        if sym.hflip:
+            out[:, vx] *= -1
+        if sym.vflip:
+            out[:, vy] *= -1
+    return out
 
 
 def undo(maps: np.ndarray, sym: GridSymmetry, normal: slice | None) -> np.ndarray:
@@ -110,22 +122,23 @@ def undo(maps: np.ndarray, sym: GridSymmetry, normal: slice | None) -> np.ndarra
 
 
 def flip_averaged(infer: Callable[[np.ndarray], np.ndarray], count: int,
-                  normal: slice | None) -> Callable[[np.ndarray], np.ndarray]:
+                  normal: slice | None, vector: slice | None = None) -> Callable[[np.ndarray], np.ndarray]:
     """``infer`` averaged over ``count`` symmetries of its input (``infer`` itself when 1).
 
     Args:
-        infer: ``(B, 3, H, W)`` -> ``(B, C, H, W)`` maps in the conventions' ranges.
+        infer: ``(B, C_in, H, W)`` -> ``(B, C, H, W)`` maps in the conventions' ranges.
         count: one of :data:`FLIP_COUNTS`.
         normal: channels of the normal vector in the output, or ``None``.
+        vector: channels of a vector in the input (see :func:`apply`), or ``None``.
     """
     syms = symmetries(count)
     if count == 1:
         return infer
 
     def averaged(batch: np.ndarray) -> np.ndarray:
-        total = undo(infer(apply(batch, syms[0])), syms[0], normal)
+        total = undo(infer(apply(batch, syms[0], vector)), syms[0], normal)
         for sym in syms[1:]:
-            total += undo(infer(apply(batch, sym)), sym, normal)
+            total += undo(infer(apply(batch, sym, vector)), sym, normal)
         total *= np.float32(1.0 / count)
         return total
 

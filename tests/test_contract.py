@@ -45,3 +45,19 @@ def test_missing_and_invalid_json():
         parse_contract(None)
     with pytest.raises(ModelError, match="not valid JSON"):
         parse_contract("{")
+
+
+def test_light_channels_round_trip_and_are_checked():
+    contract = default_contract(light="flash-offset")
+    assert (contract.input.channels, contract.input.light_channels) == (6, 3)
+    doc = json.loads(contract.to_json())
+    assert doc["input"]["light"] == "flash-offset" and doc["input"]["channels"] == 6
+    assert parse_contract(contract.to_json()) == contract
+    assert "light" not in json.loads(default_contract().to_json())["input"]
+    for change, message in (({"light": "sky-map"}, "light encoding 'sky-map' is unknown"),
+                            ({"channels": 5}, "must have 6 channels, got 5"),
+                            ({"light": None, "channels": 6}, "input must have 3 channels, got 6")):
+        bad = json.loads(contract.to_json())
+        bad["input"].update(change)
+        with pytest.raises(ModelError, match=message):
+            parse_contract(json.dumps(bad))

@@ -101,6 +101,10 @@ def _one_line(source: str, message: str) -> str:
                    "(e.g. 1,2,4) and blend the normals as a pyramid (fine detail from the full-resolution "
                    "pass, broad relief from the coarse ones); the other maps stay full resolution. For relief "
                    "much wider than the model's training material. Costs about 1/S² more per scale.")
+@click.option("--light", type=click.Choice(["auto", "none"]), default="auto", show_default=True,
+              help="For models that take the flash's position (light channels): auto finds the flash in "
+                   "each photo from its highlight and falloff; none tells the model the light is unknown "
+                   "(photos under daylight or lamps, or when --json shows a wrong flash). Other models ignore it.")
 @click.option("--skip-existing", is_flag=True,
               help="Skip a photo whose requested maps all exist (resume a batch). Default: replace them.")
 @click.option("--shard", callback=_shard_option, metavar="I/N",
@@ -115,7 +119,7 @@ def _one_line(source: str, message: str) -> str:
 @click.option("-q", "--quiet", is_flag=True, help="No progress bars (errors are still printed).")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON record per input on stdout.")
 def capture(paths, output_dir, recursive, maps, workflow, materials, fmt, model, tile, overlap, batch, flips, scales,
-            skip_existing, shard, threads, seamless, normal_convention, max_pixels, quiet, as_json) -> None:
+            light, skip_existing, shard, threads, seamless, normal_convention, max_pixels, quiet, as_json) -> None:
     """Estimate diffuse, normal, roughness and specular maps from photos of flat surfaces.
 
     PATH is an image file, a folder of images, or - to read paths from stdin (one per line).
@@ -164,7 +168,8 @@ def capture(paths, output_dir, recursive, maps, workflow, materials, fmt, model,
         return
     options = CaptureOptions(maps=select_maps(maps, workflow), fmt=fmt, output_dir=output_dir, tile=tile, overlap=overlap,
                              batch=batch, flips=int(flips), seamless=seamless, normal_convention=normal_convention,
-                             max_pixels=max_pixels, skip_existing=skip_existing, materials=materials, scales=scales)
+                             max_pixels=max_pixels, skip_existing=skip_existing, materials=materials, scales=scales,
+                             light=light)
     try:
         check_options(options)
     except InputError as exc:

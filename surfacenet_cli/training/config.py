@@ -73,6 +73,10 @@ key                        meaning
 ``data.scenes``            keyword arguments of ``datasets.render_inputs``: ``natural_fraction``;
                            ``placement``: a dict of ``scenes.TilePlacement`` fields (``{}`` = its
                            defaults) to render crops as tiles of larger phone photos
+``data.light``             with ``generator.light_channels``: the share of flash photos given
+                           "light unknown" (``unknown_share``) and the stand-ins for capture's
+                           flash-estimate error (``position_std``, ``height_std``; see
+                           ``scenes.light_offset_channels``)
 ``data.augment``           ``flip`` / ``rotate``: random flips and 90° turns of the material;
                            ``scale_range``: window side / crop side, log-uniform (zoom);
                            ``albedo_gain`` / ``albedo_saturation``: log-uniform ranges of the
@@ -159,6 +163,7 @@ DEFAULTS: dict[str, Any] = {
         ],
         "real_photos": [{"path": "real", "weight": 1.0}],
         "scenes": {},
+        "light": {"unknown_share": 0.3, "position_std": 0.04, "height_std": 0.2},
         "augment": {"flip": True, "rotate": True, "scale_range": [1.0, 1.0], "albedo_gain": [1.0, 1.0],
                     "albedo_saturation": [1.0, 1.0], "swap_normals": 0.0, "flat_normals": 0.0},
         "num_workers": 0,

@@ -322,8 +322,9 @@ def render_inputs(
     spread=None,
     placement: _render.TilePlacement | dict | None = None,
     photo: bool = True,
+    return_scenes: bool = False,
     **photo_options,
-) -> torch.Tensor:
+) -> torch.Tensor | tuple[torch.Tensor, _render.TileScenes]:
     """Training photos of a batch of materials under random scenes, on the maps' device.
 
     Scenes come from :func:`render.sample_tile_scenes` (flash over the fitted spread; natural
@@ -347,10 +348,12 @@ def render_inputs(
         spread: a :class:`render.FlashSpread` (default: the fitted one).
         placement: see above.
         photo: False returns the linear radiance instead of a photo.
+        return_scenes: also return the :class:`render.TileScenes` rendered under.
         **photo_options: passed to :func:`render.sample_photo_params` (e.g. ``jpeg_probability``).
 
     Returns:
-        ``(B, 3, H, W)`` float32 sRGB photo in [0, 1] (or linear radiance).
+        ``(B, 3, H, W)`` float32 sRGB photo in [0, 1] (or linear radiance); with
+        ``return_scenes``, ``(photo, scenes)``.
 
     Raises:
         InputError: a placement dict with an unknown key or a bad value.
@@ -365,7 +368,7 @@ def render_inputs(
                                         placement=placement, **kwargs)
     radiance = _render.render(svbrdf, scenes.tile)
     if not photo:
-        return radiance.float()
+        return (radiance.float(), scenes) if return_scenes else radiance.float()
     params = _render.sample_photo_params(b, generator=generator, device=device, **photo_options)
     noise_seed = int(torch.randint(0, 2**62, (1,), generator=generator))
     noise_generator = torch.Generator(device=device).manual_seed(noise_seed)
@@ -373,7 +376,8 @@ def render_inputs(
     if placement is not None and params.clip_budget is not None:
         gain = metered_highlight_gain(svbrdf, scenes, radiance, params)
         settings.update(exposure=params.exposure * gain, clip_budget=None)
-    return _render.to_photo(radiance, generator=noise_generator, **settings)
+    out = _render.to_photo(radiance, generator=noise_generator, **settings)
+    return (out, scenes) if return_scenes else out
 
 
 @functools.lru_cache(maxsize=16)

@@ -34,6 +34,7 @@ from .. import __version__
 from ..contract import METADATA_KEY, ModelContract, default_contract
 from ..conventions import MAPS
 from ..errors import ModelError
+from ..light import LIGHT_ENCODING
 from .checkpoint import inference_weights
 from .networks import SurfaceNetGenerator, build_generator, count_flops, count_parameters
 
@@ -153,7 +154,7 @@ def model_contract(
                             + ", shared full-resolution features, one head per map",
             "config": gen.config,
             "parameters": count_parameters(gen),
-            "gflops_per_256px": round(count_flops(gen, torch.zeros(1, 3, 256, 256)) / 1e9, 3),
+            "gflops_per_256px": round(count_flops(gen, torch.zeros(1, _input_channels(gen), 256, 256)) / 1e9, 3),
             "flops_counted": "2 x multiply-accumulates of convolution and linear layers",
         },
         "map_encodings": _map_encodings(),
@@ -167,6 +168,7 @@ def model_contract(
         "export": dict(export or {}),
     }
     return default_contract(
+        light=LIGHT_ENCODING if gen.light_channels else None,
         name=name or f"surfacenet-{gen.config['name']}",
         version=version or f"{__version__}+step{step if step is not None else 0}",
         tile_size=tile_size,
@@ -175,9 +177,14 @@ def model_contract(
     )
 
 
+def _input_channels(gen: SurfaceNetGenerator) -> int:
+    """The exported graph's input channels: the photo's 3, then the light channels if any."""
+    return 3 + gen.light_channels
+
+
 def _export_graph(gen: SurfaceNetGenerator, path: Path, *, opset: int, exporter: str, input_name: str,
                   output_name: str) -> None:
-    example = (torch.rand(1, 3, 64, 64) * 2 - 1,)
+    example = (torch.rand(1, _input_channels(gen), 64, 64) * 2 - 1,)
     with warnings.catch_warnings(), torch.no_grad():
         warnings.simplefilter("ignore")  # the exporters' deprecation/tracer chatter is not for users
         if exporter == "legacy":
@@ -218,7 +225,7 @@ def _compare(gen: SurfaceNetGenerator, session: Any, shapes: Sequence[tuple[int,
     rng = np.random.default_rng(20210)
     result = {}
     for batch, height, width in shapes:
-        photo = rng.uniform(-1.0, 1.0, size=(batch, 3, height, width)).astype(np.float32)
+        photo = rng.uniform(-1.0, 1.0, size=(batch, _input_channels(gen), height, width)).astype(np.float32)
         with torch.no_grad():
             ref = gen(torch.from_numpy(photo)).numpy()
         (out,) = session.run([output_name], {input_name: photo})
@@ -231,16 +238,30 @@ def _compare(gen: SurfaceNetGenerator, session: Any, shapes: Sequence[tuple[int,
     return result
 
 
-def _calibration_inputs(kind: str, count: int, size: int = 256, seed: int = 7) -> list[np.ndarray]:
+def _calibration_inputs(kind: str, count: int, size: int = 256, seed: int = 7,
+                        light_channels: int = 0) -> list[np.ndarray]:
     """Photos in the model's input domain for int8 calibration: rendered procedural materials
-    (the distribution the model was trained on) or uniform noise (fast, for tests)."""
+    (the distribution the model was trained on), with the light channels capture would estimate
+    for them, or uniform noise (fast, for tests)."""
     if kind == "random":
         rng = np.random.default_rng(seed)
-        return [rng.uniform(-1, 1, size=(1, 3, size, size)).astype(np.float32) for _ in range(count)]
+        return [rng.uniform(-1, 1, size=(1, 3 + light_channels, size, size)).astype(np.float32) for _ in range(count)]
+    from ..colorspace import srgb_to_linear
+    from ..light import estimate_flash
+    from ..light import light_channels as capture_light
     from .datasets import ProceduralDataset
 
     stream = iter(ProceduralDataset(size=size, crop_size=size, seed=seed, image="render"))
-    return [(next(stream)["image"].numpy()[None] * 2.0 - 1.0).astype(np.float32) for _ in range(count)]
+    out = []
+    for _ in range(count):
+        photo = next(stream)["image"].numpy()
+        x = photo * 2.0 - 1.0
+        if light_channels:
+            linear = srgb_to_linear(np.ascontiguousarray(photo.transpose(1, 2, 0))).astype(np.float32)
+            light = capture_light(size, size, estimate_flash(linear)).transpose(2, 0, 1)
+            x = np.concatenate([x, light])
+        out.append(x[None].astype(np.float32))
+    return out
 
 
 def _quantize_int8(source: Path, target: Path, inputs: list[np.ndarray], input_name: str) -> None:
@@ -383,7 +404,7 @@ def export_onnx(
         final, quantized = tmp, {}
         if quantize == "int8":
             say(f"calibrating int8 on {calibration_count} {calibration} inputs")
-            inputs = _calibration_inputs(calibration, calibration_count, calibration_size)
+            inputs = _calibration_inputs(calibration, calibration_count, calibration_size, light_channels=gen.light_channels)
             say("quantising")
             try:
                 _quantize_int8(tmp, tmp_q, inputs, input_name)

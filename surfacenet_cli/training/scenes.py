@@ -50,6 +50,8 @@ __all__ = [
     "concat_scenes",
     "SCENES",
     "make_scene",
+    "flash_position",
+    "light_offset_channels",
 ]
 
 #: Full field of view of the default camera; the patch fills the frame at distance 1/tan(fov/2).
@@ -716,3 +718,51 @@ def make_scene(name: str, **kwargs: object) -> Scene:
     except KeyError:
         raise ValueError(f"unknown scene {name!r}; valid scenes: {', '.join(SCENES)}") from None
     return factory(**kwargs)
+
+
+def flash_position(scene: Scene) -> torch.Tensor:
+    """``(B, 3)`` the flash's position: the intensity-weighted mean of the scene's point lights
+    (a disc flash's centre). Meaningful for flash scenes only."""
+    w = scene.light_intensity.sum(-1, keepdim=True)
+    return (scene.light_pos * w).sum(1) / w.sum(1).clamp_min(1e-12)
+
+
+def light_offset_channels(
+    scene: Scene,
+    height: int,
+    width: int,
+    *,
+    known: torch.Tensor | None = None,
+    generator: torch.Generator | None = None,
+    position_std: float = 0.0,
+    height_std: float = 0.0,
+) -> torch.Tensor:
+    """The generator's light-offset input channels for crops rendered under flash scenes.
+
+    The training side of :func:`surfacenet_cli.light.light_channels`: for the flash at ``L``
+    (:func:`flash_position`, crop units) and the pixel centre ``p`` (``x = -1 + (2j + 1) / W``,
+    ``y = 1 - (2i + 1) / H``), channel 0 is ``(L_x - p_x) / L_z``, channel 1 ``(L_y - p_y) / L_z``
+    (tangents of the direction to the light, x right, y up) and channel 2 is 1. Items where
+    ``known`` is False get zeros ("light unknown", the input of naturally lit photos).
+
+    ``position_std`` and ``height_std`` stand in for the error of capture's estimate
+    (:func:`surfacenet_cli.light.estimate_flash`): the foot point moves by ``N(0, position_std)``
+    times the height in x and y, the height is multiplied by ``exp(N(0, height_std))``; three
+    normal draws per item from ``generator`` (on the CPU), made whether or not the stds are 0.
+
+    Shape: ``(B, 3, height, width)`` float32 on the scene's device.
+    """
+    b, dev = scene.batch_size, scene.device
+    pos = flash_position(scene).float().cpu()
+    noise = _randn((b, 3), generator).cpu()
+    lz = pos[:, 2] * torch.exp(noise[:, 2] * height_std)
+    lxy = pos[:, :2] + noise[:, :2] * position_std * pos[:, 2:3]
+    xs = -1 + (2 * torch.arange(width, dtype=torch.float32) + 1) / width
+    ys = 1 - (2 * torch.arange(height, dtype=torch.float32) + 1) / height
+    cx = (lxy[:, 0, None] - xs[None]) / lz[:, None]
+    cy = (lxy[:, 1, None] - ys[None]) / lz[:, None]
+    out = torch.stack([cx[:, None, :].expand(b, height, width), cy[:, :, None].expand(b, height, width),
+                       torch.ones(b, height, width)], 1)
+    if known is not None:
+        out = out * known.cpu().float()[:, None, None, None]
+    return out.to(dev)

@@ -33,6 +33,7 @@ from torch import nn
 from ..errors import InputError, ModelError
 from . import distributed as ddp
 from .checkpoint import inference_weights, load_checkpoint
+from .networks.generator import with_light
 from .seeding import derive_seed, step_generator
 from .stream import Batch
 
@@ -121,8 +122,8 @@ class GanStep:
         state: a checkpoint dict to resume from (weights, optimisers, weight average);
             ``state_path`` names it in errors.
         init_from: a checkpoint whose generator weights (its weight average where it has one)
-            start the run (ignored when resuming). A checkpoint without encoder skips starts a
-            generator with them (:func:`.networks.expand_state_dict`: same function at step 0).
+            start the run (ignored when resuming). A checkpoint without encoder skips or light
+            channels starts a generator with them (:func:`.networks.expand_state_dict`: same function at step 0).
         last_checkpoint: named in the divergence error as the checkpoint that still holds good weights.
 
     Networks are built from ``torch.manual_seed(derive_seed(seed, "init"))``, so a run's start is
@@ -174,9 +175,10 @@ class GanStep:
         if init_from is not None and state is None:
             init = load_checkpoint(init_from)
             weights = inference_weights(init)
-            if generator.encoder_skips and not any(k.startswith("encoder_proj.") for k in weights):
-                # A generator without encoder skips starts this one exactly (zero weights on the
-                # new decoder inputs); anything else that differs fails the strict load below.
+            if generator.grown_inputs or generator.light_inputs:
+                # A generator without encoder skips or light channels starts this one exactly
+                # (zero weights on the new inputs); anything else that differs fails the strict
+                # load below.
                 try:
                     weights = expand_state_dict(weights, generator)
                 except ValueError:
@@ -187,6 +189,7 @@ class GanStep:
                 raise ModelError(f"{init_from}: generator weights do not fit config generator ({exc})") from None
         # Channels-last is oneDNN's native layout: no reorder around every convolution on CPU.
         self.memory_format = torch.channels_last if config.get("channels_last") else torch.contiguous_format
+        self.light_channels = generator.light_channels
         generator.to(device, memory_format=self.memory_format)
         if discriminator is not None:
             discriminator.to(device, memory_format=self.memory_format)
@@ -277,6 +280,13 @@ class GanStep:
         x_syn = batch.image * 2.0 - 1.0
         x_real = batch.real * 2.0 - 1.0 if (adversarial and batch.real is not None) else None
         inputs = x_syn if x_real is None else torch.cat([x_syn, x_real])
+        if self.light_channels:
+            # The real photos' light is unknown (zeros); the discriminator sees the photos alone.
+            light = batch.light if batch.light is not None else x_syn.new_zeros(
+                (b, self.light_channels, *x_syn.shape[2:]))
+            if x_real is not None:
+                light = torch.cat([light, light.new_zeros((x_real.shape[0], *light.shape[1:]))])
+            inputs = with_light(inputs, light, self.light_channels)
         inputs = inputs.contiguous(memory_format=self.memory_format)
         with precision_ctx(self.device, self.precision):
             out = self.generator(inputs).float()

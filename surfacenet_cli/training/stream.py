@@ -243,12 +243,16 @@ class Batch:
         image: ``(B, 3, c, c)`` rendered photos, sRGB in [0, 1].
         real: ``(Br, 3, c, c)`` unlabeled real photos, sRGB in [0, 1], or ``None``.
         names: the material name of each synthetic sample.
+        light: ``(B, 3, c, c)`` the photos' light-offset channels
+            (:func:`.scenes.light_offset_channels`; zeros where the light is unknown: natural light,
+            stored photos), or ``None`` when the generator has no light channels.
     """
 
     svbrdf: torch.Tensor
     image: torch.Tensor
     real: torch.Tensor | None
     names: list[str] = field(default_factory=list)
+    light: torch.Tensor | None = None
 
 
 def _window(image: torch.Tensor, side: int, g: torch.Generator) -> torch.Tensor:
@@ -311,6 +315,8 @@ class DataStream:
         self.swap_normals = float(aug.get("swap_normals", 0.0))
         self.flat_normals = float(aug.get("flat_normals", 0.0))
         self.scenes = dict(data.get("scenes", {}))
+        #: the light-offset channels' settings (``data.light``), or None without them.
+        self.light = dict(data.get("light") or {}) if int(config["generator"].get("light_channels", 0)) else None
         from .scenes import TilePlacement
 
         TilePlacement.coerce(self.scenes.get("placement"))  # a bad placement fails here, not at step 1
@@ -451,29 +457,39 @@ class DataStream:
         from .datasets import lift_roughness
 
         g = step_generator(self.seed, part["step"], self.rank, "scene")
+        # The light channels' noise has its own stream: the photos are those drawn without them.
+        light = None if self.light is None else dict(
+            self.light, generator=step_generator(self.seed, part["step"], self.rank, "light"))
         svbrdf = part["svbrdf"]
         if part.get("roughness_offset") is None:
-            return {**part, "image": _render_inputs(svbrdf, g, self.scenes)}
+            image, lights = _render_inputs(svbrdf, g, self.scenes, light)
+            return {**part, "image": image, "light": lights}
         offset = part["roughness_offset"].to(svbrdf.device)
         if bool((offset > 0).any()):
             svbrdf = lift_roughness(svbrdf, offset)
         stored = part["stored"].to(svbrdf.device)
         image = part["photo"].to(svbrdf.device, dtype=torch.float32).clone()
+        # Stored photos' light is not known: zeros, as for natural light.
+        lights = None if light is None else torch.zeros_like(image)
         todo = (~stored).nonzero().flatten()
         if todo.numel():
-            image[todo] = _render_inputs(svbrdf[todo], g, self.scenes)
-        return {**part, "image": image}
+            image[todo], rendered = _render_inputs(svbrdf[todo], g, self.scenes, light)
+            if lights is not None:
+                lights[todo] = rendered
+        return {**part, "image": image, "light": lights}
 
     def finish(self, part: Mapping[str, Any]) -> Batch:
         """Move :meth:`materials`' output to the device and render its photos there (unless a
         loader worker already rendered them on the CPU)."""
         svbrdf = part["svbrdf"].to(self.device, non_blocking=True)
         if part.get("image") is not None:
-            image = part["image"].to(self.device, non_blocking=True)
+            image, light = part["image"].to(self.device, non_blocking=True), part.get("light")
+            light = None if light is None else light.to(self.device, non_blocking=True)
         else:
-            image = self.render({**part, "svbrdf": svbrdf})["image"]
+            rendered = self.render({**part, "svbrdf": svbrdf})
+            image, light = rendered["image"], rendered["light"]
         real = None if part["real"] is None else part["real"].to(self.device, non_blocking=True)
-        return Batch(svbrdf=svbrdf, image=image, real=real, names=list(part["names"]))
+        return Batch(svbrdf=svbrdf, image=image, real=real, names=list(part["names"]), light=light)
 
     def batch(self, step: int, batch_size: int, real_batch_size: int) -> Batch:
         """Step ``step``'s batch on the device (see the class docstring)."""
@@ -535,24 +551,40 @@ class _Steps(torch.utils.data.Dataset):
         return self.stream.render(part) if self.render else part
 
 
-def _render_inputs(svbrdf: torch.Tensor, g: torch.Generator, scenes: Mapping[str, Any]) -> torch.Tensor:
-    """Rendered training photos for a batch of maps, on their device (sRGB in [0, 1]).
+def _render_inputs(svbrdf: torch.Tensor, g: torch.Generator, scenes: Mapping[str, Any],
+                   light: Mapping[str, Any] | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Rendered training photos for a batch of maps, on their device (sRGB in [0, 1]), and their
+    light-offset channels (``None`` without ``light``).
 
     Flash-lit and naturally lit items are rendered in two calls of :func:`datasets.render_inputs`:
     a mixed batch pads every item's light list to the natural scenes' many lights, which costs
     about ten times a flash render for the flash items too.
+
+    ``light`` (``data.light`` plus its ``generator``): flash items get the channels of their
+    scene (:func:`.scenes.light_offset_channels` with ``position_std`` and ``height_std``), except
+    an ``unknown_share`` of them, which get zeros like the naturally lit items: capture finds no
+    flash in some flash photos, and a generator must then still work from the photo alone.
     """
     from .datasets import render_inputs
+    from .scenes import light_offset_channels
 
     options = dict(scenes)
     fraction = float(options.pop("natural_fraction", 0.0))
     natural = torch.rand(svbrdf.shape[0], generator=g) < fraction
     out = torch.empty(svbrdf.shape[0], 3, *svbrdf.shape[2:], device=svbrdf.device)
+    lights = None if light is None else torch.zeros_like(out)
     with torch.no_grad(), torch.autocast(svbrdf.device.type, enabled=False):
         for mask, share in ((~natural, 0.0), (natural, 1.0)):
             if bool(mask.any()):
                 idx = mask.nonzero().flatten().to(svbrdf.device)
-                photo = render_inputs(svbrdf[idx], generator=g, natural_fraction=share, **options)
+                photo, drawn = render_inputs(svbrdf[idx], generator=g, natural_fraction=share, return_scenes=True,
+                                             **options)
                 out[idx] = photo.float().clamp(0.0, 1.0)
-    return out
-
+                if lights is not None and share == 0.0:
+                    lg = light["generator"]
+                    known = torch.rand(idx.numel(), generator=lg) >= float(light.get("unknown_share", 0.0))
+                    lights[idx] = light_offset_channels(
+                        drawn.tile, *svbrdf.shape[2:], known=known, generator=lg,
+                        position_std=float(light.get("position_std", 0.0)),
+                        height_std=float(light.get("height_std", 0.0))).to(svbrdf.device)
+    return out, lights

@@ -31,6 +31,7 @@ from torch import nn
 
 from . import distributed as ddp
 from .checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from .networks.generator import with_light
 from .seeding import derive_seed
 from .step import GanStep, precision_ctx
 from .stream import Batch, DataStream, load_split
@@ -294,8 +295,11 @@ class Trainer:
             idx = snapshot_indices(len(self.validation.names), int(val["snapshot_items"]))
             if idx:
                 images, truth = self.validation.images[idx], self.validation.svbrdf[idx]
+                x = images * 2.0 - 1.0
+                if getattr(g, "light_channels", 0) and self.validation.light is not None:
+                    x = with_light(x, self.validation.light[idx], g.light_channels)
                 with precision_ctx(self.device, self.precision):
-                    pred = g(images * 2.0 - 1.0).float()
+                    pred = g(x).float()
                 try:
                     write_contact_sheet(self.run_dir / "snapshots" / f"step_{self.step:07d}.png",
                                         images, pred, truth)

@@ -34,6 +34,9 @@ class ValidationSet:
         groups: the split key of each item (``des19``, ``pbr``).
         images: ``(N, 3, s, s)`` input photos, sRGB in [0, 1].
         svbrdf: ``(N, 10, s, s)`` ground-truth maps.
+        light: ``(N, 3, s, s)`` light-offset channels as capture computes them from each photo
+            (:func:`surfacenet_cli.light.estimate_flash`: zeros where it finds no flash), for
+            generators with light channels.
     """
 
     names: list[str]
@@ -41,6 +44,7 @@ class ValidationSet:
     groups: list[str]
     images: torch.Tensor
     svbrdf: torch.Tensor
+    light: torch.Tensor | None = None
 
 
 def _square(t: torch.Tensor, size: int, *, svbrdf: bool) -> torch.Tensor:
@@ -85,7 +89,18 @@ def build_validation_set(split: Mapping[str, Any] | None, root: Path, *, dataset
             groups.append(sample.group)
             images.append(_square(photo, size, svbrdf=False).clamp(0, 1))
             maps.append(_square(stacked, size, svbrdf=True))
-    return ValidationSet(names, lights, groups, torch.stack(images).to(device), torch.stack(maps).to(device))
+    return ValidationSet(names, lights, groups, torch.stack(images).to(device), torch.stack(maps).to(device),
+                         torch.stack([_capture_light(image) for image in images]).to(device))
+
+
+def _capture_light(image: torch.Tensor) -> torch.Tensor:
+    """``(3, s, s)`` light channels of an sRGB ``(3, s, s)`` photo, estimated as capture does."""
+    from ..colorspace import srgb_to_linear
+    from ..light import estimate_flash, light_channels
+
+    linear = srgb_to_linear(image.permute(1, 2, 0).numpy().astype(np.float32)).astype(np.float32)
+    channels = light_channels(*linear.shape[:2], estimate_flash(linear))
+    return torch.from_numpy(np.ascontiguousarray(channels.transpose(2, 0, 1)))
 
 
 @torch.no_grad()
@@ -98,10 +113,14 @@ def evaluate_generator(generator: nn.Module, vset: ValidationSet, *, device: tor
     the mean over lightings of the all-items rendering RMSE (lower is better; ``best.pt`` follows it).
     """
     from .metrics import normal_correlation, svbrdf_metrics
+    from .networks.generator import with_light
 
     preds = []
+    light_channels = int(getattr(generator, "light_channels", 0))
     for i in range(0, len(vset.names), batch_size):
         x = vset.images[i : i + batch_size] * 2.0 - 1.0
+        if light_channels:
+            x = with_light(x, None if vset.light is None else vset.light[i : i + batch_size], light_channels)
         with precision_ctx(device, precision):
             preds.append(generator(x).float())
     pred = torch.cat(preds)

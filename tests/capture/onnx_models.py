@@ -28,10 +28,11 @@ LOCAL_B = np.random.default_rng(8).uniform(-0.5, 0.5, size=10).astype(np.float32
 
 def contract_json(*, map_range: tuple[float, float] | None = None, input_name: str = "image",
                   output_name: str = "maps", encoding: str = "srgb", multiple_of: int = 1,
-                  tile: int = 64, overlap: int = 16) -> str:
-    """Metadata JSON; ``map_range`` overrides every map's output range (e.g. (0, 1) after a sigmoid)."""
+                  tile: int = 64, overlap: int = 16, light: str | None = None) -> str:
+    """Metadata JSON; ``map_range`` overrides every map's output range (e.g. (0, 1) after a sigmoid);
+    ``light``: the light-channel encoding of the input (6 channels), or None (3)."""
     contract = default_contract(name="test-model", version="1", input_name=input_name, output_name=output_name,
-                                tile_size=tile, tile_overlap=overlap)
+                                tile_size=tile, tile_overlap=overlap, light=light)
     doc = json.loads(contract.to_json())
     doc["input"]["encoding"] = encoding
     doc["input"]["multiple_of"] = multiple_of
@@ -59,7 +60,7 @@ def conv_generator(path: Path, weight: np.ndarray, bias: np.ndarray, *, activati
     """A one-convolution generator: ``(N, 3, H, W) -> (N, C, H, W)`` with 'same' zero padding.
 
     Args:
-        weight: ``(C, 3, k, k)`` float32, k odd.
+        weight: ``(C, C_in, k, k)`` float32, k odd (``C_in`` 3, or 6 with light channels).
         bias: ``(C,)``.
         activation: ``None`` or an ONNX unary op name (``"Sigmoid"``, ``"Tanh"``).
         metadata: the contract JSON; ``"default"`` = :func:`contract_json` with matching names; ``None`` = none.
@@ -68,7 +69,8 @@ def conv_generator(path: Path, weight: np.ndarray, bias: np.ndarray, *, activati
     """
     k = weight.shape[-1]
     h, w = fixed_size if fixed_size else ("H", "W")
-    in_shape = ["N", 3, h, w] if input_rank == 4 else [3, h, w]
+    c_in = weight.shape[1]
+    in_shape = ["N", c_in, h, w] if input_rank == 4 else [c_in, h, w]
     x = helper.make_tensor_value_info(input_name, TensorProto.FLOAT, in_shape)
     y = helper.make_tensor_value_info(output_name, TensorProto.FLOAT, ["N", weight.shape[0], h, w])
     inits = [numpy_helper.from_array(weight.astype(np.float32), "W"), numpy_helper.from_array(bias.astype(np.float32), "B")]

@@ -212,7 +212,7 @@ def test_the_lifted_render_is_the_render_of_the_lifted_maps_and_the_targets_stay
         torch.testing.assert_close(maps[:, rough].double(), o + (1 - o) * r, atol=1e-7, rtol=0)
         assert torch.equal(maps[~des19], part["svbrdf"][~des19])
         assert bool((maps[des19][:, rough] >= 0.05 - 1e-7).all())
-        expected = _render_inputs(maps, step_generator(0, step, 0, "scene"), {})
+        expected = _render_inputs(maps, step_generator(0, step, 0, "scene"), {})[0]
         image = lifted.render(part)["image"]
         assert torch.equal(image, expected)
         assert not torch.equal(image[des19], plain.render(before)["image"][des19])  # the lift shows

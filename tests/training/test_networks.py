@@ -452,3 +452,80 @@ def test_encoder_skips_keep_translation_equivariance(axis):
         gaps[offset] = float((full - part).narrow(axis, 160, 64).abs().max())
     assert gaps[48] < 1e-5
     assert gaps[44] > 1e-4
+
+
+def _wake_light(gen, scale: float = 0.3) -> None:
+    """Random weights on the inputs that read the light channels (zero at construction)."""
+    params = dict(gen.named_parameters())
+    with torch.no_grad():
+        for key, (dim, start) in gen.light_inputs.items():
+            params[key].narrow(dim, start, gen.light_channels).normal_(0.0, scale)
+
+
+@pytest.mark.parametrize("skips", [False, True])
+def test_light_channels_start_as_the_generator_without_them(skips):
+    """From a 3-channel generator's weights (with or without encoder skips), a generator with
+    light channels computes the same maps whatever the light channels hold, in eval and training
+    mode; a 3-channel input is "light unknown" (zeros)."""
+    from surfacenet_cli.training.networks import expand_state_dict, with_light
+
+    torch.manual_seed(7)
+    old = build_generator({**COMPACT_NP, "encoder_skips": skips})
+    _randomise_bn(old)
+    new = build_generator({**COMPACT_NP, "encoder_skips": skips, "light_channels": 3})
+    assert new.backbone.conv1.weight.shape[1] == 6
+    assert set(new.light_inputs) == {"backbone.conv1.weight", "decoder.0.up.weight", "decoder.1.up.weight",
+                                     "decoder.2.up.weight"}
+    state = expand_state_dict(old.state_dict(), new)
+    new.load_state_dict(state)
+    photo = torch.rand(2, 3, 64, 96) * 2 - 1
+    light = torch.randn(2, 3, 64, 96)
+    with torch.no_grad():
+        for mode in (new.eval, new.train):
+            mode()
+            old.train(new.training)
+            torch.testing.assert_close(new(with_light(photo, light, 3)), old(photo), atol=1e-5, rtol=0)
+        new.eval()
+        torch.testing.assert_close(new(photo), new(with_light(photo, None, 3)), atol=0, rtol=0)
+    # The light path is live once its weights move, and reads the channels.
+    _wake_light(new)
+    with torch.no_grad():
+        a = new(with_light(photo, light, 3))
+        b = new(with_light(photo, -light, 3))
+    assert (a - b).abs().max() > 1e-3
+    # A light generator's own weights expand to themselves.
+    again = expand_state_dict(new.state_dict(), new)
+    assert all(torch.equal(again[k], v) for k, v in new.state_dict().items())
+
+
+def test_light_channels_expand_a_skips_state_into_both():
+    """Encoder skips trained, light channels added: each segment of the widened decoder inputs
+    keeps its values (skip rows included), the light rows are zero."""
+    from surfacenet_cli.training.networks import expand_state_dict
+
+    torch.manual_seed(8)
+    old = build_generator({**TINY_NP, "encoder_skips": True})
+    _wake_skips(old)
+    new = build_generator({**TINY_NP, "encoder_skips": True, "light_channels": 3})
+    state = expand_state_dict(old.state_dict(), new)
+    for key in ("decoder.1.up.weight", "decoder.2.up.weight"):
+        start = new.light_inputs[key][1]
+        assert torch.equal(state[key][:start], old.state_dict()[key])
+        assert float(state[key][start:].abs().max()) == 0.0
+    plain = build_generator({**TINY_NP, "light_channels": 3})
+    with pytest.raises(ValueError, match="unexpected keys"):
+        expand_state_dict(old.state_dict(), plain)
+    with pytest.raises(ValueError, match="light_channels must be 0 or 3"):
+        build_generator({**TINY_NP, "light_channels": 2})
+    with pytest.raises(ValueError, match=r"\(B, 3, H, W\) or \(B, 6, H, W\)"):
+        plain(torch.zeros(1, 4, 32, 32))
+
+
+def test_light_channel_gradients_reach_the_new_weights():
+    torch.manual_seed(9)
+    gen = build_generator({**TINY_NP, "light_channels": 3}).train()
+    params = dict(gen.named_parameters())
+    x = torch.cat([torch.rand(2, 3, 32, 32) * 2 - 1, torch.randn(2, 3, 32, 32)], 1)
+    (gen(x) * torch.randn(2, 10, 32, 32)).sum().backward()
+    for key, (dim, start) in gen.light_inputs.items():
+        assert params[key].grad.narrow(dim, start, 3).abs().max() > 0, key

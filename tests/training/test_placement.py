@@ -278,9 +278,9 @@ def test_placement_options_from_a_config_dict():
 def test_the_trainer_passes_placement_from_data_scenes():
     maps = random_svbrdf(6, 32, seed=5)
     options = {"natural_fraction": 0.3, "placement": {"centre_probability": 0.0, "scale_range": [4, 8]}}
-    a = _render_inputs(maps, torch.Generator().manual_seed(9), options)
-    b = _render_inputs(maps, torch.Generator().manual_seed(9), options)
-    plain = _render_inputs(maps, torch.Generator().manual_seed(9), {"natural_fraction": 0.3})
+    a = _render_inputs(maps, torch.Generator().manual_seed(9), options)[0]
+    b = _render_inputs(maps, torch.Generator().manual_seed(9), options)[0]
+    plain = _render_inputs(maps, torch.Generator().manual_seed(9), {"natural_fraction": 0.3})[0]
     assert a.shape == (6, 3, 32, 32) and 0 <= float(a.min()) and float(a.max()) <= 1
     assert torch.equal(a, b) and not torch.equal(a, plain)
     with pytest.raises(InputError, match="valid keys"):

@@ -834,3 +834,48 @@ def test_profiled_steps_time_every_part_and_train_the_same(tmp_path):
         assert on.losses == off.losses  # profiling changes no result
     a, b = (load_checkpoint(tmp_path / mode / "last.pt") for mode in ("on", "off"))
     assert all(torch.equal(v, b["generator"][k]) for k, v in a["generator"].items())
+
+
+def test_light_channels_train_validate_export_and_capture(tmp_path):
+    """A generator with light channels, started from one without: the stream gives it channels
+    (zeros for natural light), validation estimates them from each photo as capture does, the
+    light weights move, and the exported file takes 6 channels that capture fills in."""
+    from click.testing import CliRunner
+
+    from surfacenet_cli.cli import main
+    from surfacenet_cli.contract import parse_contract
+    from surfacenet_cli.io import write_map
+    from surfacenet_cli.session import load_generator
+    from surfacenet_cli.training.networks import build_generator
+
+    torch.manual_seed(8)
+    old = build_generator(tiny()["generator"])
+    save_checkpoint({"generator": old.state_dict(), "generator_config": old.config, "step": 7}, tmp_path / "old.pt")
+    cfg = with_data(tmp_path / "data", steps=3, generator={"light_channels": 3},
+                    validation={"every": 3, "datasets": ["des19", "pbr"], "size": 64, "snapshot_items": 2})
+    cfg["data"]["scenes"] = {"natural_fraction": 0.5}
+    trainer = Trainer(cfg, tmp_path / "run", init_from=tmp_path / "old.pt")
+    assert trainer.validation.light.shape == (4, 3, 64, 64)
+    batch = trainer.data.batch(0, 2, 0)
+    assert batch.light.shape == (2, 3, 64, 64)
+    gen = trainer.generator
+    trainer.run()
+    params = dict(gen.named_parameters())
+    for key, (dim, start) in gen.light_inputs.items():
+        assert params[key].narrow(dim, start, 3).abs().max() > 0, key
+    onnx_path = tmp_path / "light.onnx"
+    runner = CliRunner()
+    result = runner.invoke(main, ["export", str(tmp_path / "run" / "last.pt"), "-o", str(onnx_path), "-q"])
+    assert result.exit_code == 0, result.output
+    contract = load_generator(onnx_path).contract
+    assert contract.input.channels == 6 and contract.input.light == "flash-offset"
+    assert parse_contract(contract.to_json()) == contract
+    photo = np.random.default_rng(4).uniform(0.05, 0.9, (72, 88, 3)).astype(np.float32)
+    write_map(tmp_path / "photo.png", "diffuse", photo, fmt="png")
+    for light in ("auto", "none"):
+        result = runner.invoke(main, ["capture", str(tmp_path / "photo.png"), "-o", str(tmp_path / light), "--json",
+                                      "--model", str(onnx_path), "--tile", "64", "--overlap", "16", "--threads", "1",
+                                      "--flips", "2", "--light", light])
+        assert result.exit_code == 0, result.output
+        record = json.loads(result.output.strip().splitlines()[-1])
+        assert record["status"] == "ok" and "flash" in record

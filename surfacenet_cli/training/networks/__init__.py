@@ -15,6 +15,7 @@ from .generator import (
     build_generator,
     expand_state_dict,
     generator_config,
+    with_light,
     zero_unreached_aspp_taps,
 )
 
@@ -28,6 +29,7 @@ __all__ = [
     "build_generator",
     "expand_state_dict",
     "generator_config",
+    "with_light",
     "zero_unreached_aspp_taps",
     "DISCRIMINATORS",
     "DiscriminatorConfig",

@@ -26,6 +26,12 @@ and 1/2 scale (layer1's output and the stem's): the paper's decoder sees fine de
 downsampled photos, while relief is local and high-frequency. The decoder input channels that
 read them start at zero, so such a generator starts as exactly the one without them
 (:func:`expand_state_dict` turns the weights of one into the other's).
+
+``light_channels`` (not in the paper) widens the input from the photo's 3 channels to 3 + the
+light-offset channels of :mod:`surfacenet_cli.light` (where the flash is relative to each pixel,
+or zeros where that is unknown), read by the stem and, beside the photo, by every input skip.
+Their weights start at zero too, so such a generator also starts as the one without them, and a
+3-channel input is taken as "light unknown" (zeros appended).
 """
 
 from __future__ import annotations
@@ -53,6 +59,7 @@ __all__ = [
     "build_generator",
     "expand_state_dict",
     "generator_config",
+    "with_light",
     "zero_unreached_aspp_taps",
 ]
 
@@ -86,6 +93,8 @@ class GeneratorConfig:
             input is at H/4 (layer1's output) and H/2 (the stem's); needs the learned decoder.
         encoder_skip_channels: channels of each encoder-skip projection (1×1 conv + BN + ReLU).
         head_kernel: kernel size of each map head (authors' code: 1).
+        light_channels: 0 (the photo alone) or :data:`surfacenet_cli.light.LIGHT_CHANNELS`: the
+            input is then ``(B, 3 + light_channels, H, W)``, the photo followed by the channels.
         input_norm: ``"imagenet"`` re-normalises the [-1, 1] photo with ImageNet mean/std (for
             torchvision ImageNet backbone weights); ``"none"`` feeds it as is.
         backbone_weights: optional path of a torchvision-format ResNet state_dict, loaded at build
@@ -109,6 +118,7 @@ class GeneratorConfig:
     encoder_skips: bool = False
     encoder_skip_channels: int = 16
     head_kernel: int = 1
+    light_channels: int = 0
     input_norm: str = "none"
     backbone_weights: str | None = None
 
@@ -177,6 +187,10 @@ def generator_config(config: Mapping[str, Any] | GeneratorConfig | str | None = 
         raise ValueError(f"head_kernel must be odd, got {cfg.head_kernel}")
     if cfg.encoder_skips and cfg.decoder != "learned":
         raise ValueError("encoder_skips needs decoder 'learned' (the interpolate decoder has no H/4, H/2 stages)")
+    from ...light import LIGHT_CHANNELS
+
+    if cfg.light_channels not in (0, LIGHT_CHANNELS):
+        raise ValueError(f"light_channels must be 0 or {LIGHT_CHANNELS}, got {cfg.light_channels}")
     if cfg.encoder_skips and cfg.encoder_skip_channels < 1:
         raise ValueError(f"encoder_skip_channels must be positive, got {cfg.encoder_skip_channels}")
     return cfg
@@ -248,7 +262,10 @@ class SurfaceNetGenerator(nn.Module):
     """Photo -> SVBRDF maps.
 
     Shape:
-        input ``(B, 3, H, W)`` float, sRGB photo mapped to [-1, 1], H and W multiples of 8;
+        input ``(B, 3, H, W)`` float, sRGB photo mapped to [-1, 1], H and W multiples of 8; with
+        ``light_channels`` ``L``, ``(B, 3 + L, H, W)``: the photo, then the light-offset channels
+        as :func:`surfacenet_cli.light.light_channels` defines them (a 3-channel input gets zeros,
+        "light unknown");
         output ``(B, 10, H, W)`` float32 in the conventions (see :func:`activate_maps`).
 
     Attributes:
@@ -266,9 +283,15 @@ class SurfaceNetGenerator(nn.Module):
         else:
             mean, std = torch.zeros(1, 3, 1, 1), torch.ones(1, 3, 1, 1)
         # [-1, 1] -> ((x + 1) / 2 - mean) / std, as one affine map: x * scale + shift.
-        self.register_buffer("in_scale", (0.5 / std) if config.input_norm == "imagenet" else std, persistent=False)
-        self.register_buffer("in_shift", ((0.5 - mean) / std) if config.input_norm == "imagenet" else mean,
-                             persistent=False)
+        scale = (0.5 / std) if config.input_norm == "imagenet" else std
+        shift = ((0.5 - mean) / std) if config.input_norm == "imagenet" else mean
+        self.light_channels = config.light_channels
+        if self.light_channels:
+            # The light channels go in as they are (the normalisation is the photo's).
+            scale = torch.cat([scale, torch.ones(1, self.light_channels, 1, 1)], 1)
+            shift = torch.cat([shift, torch.zeros(1, self.light_channels, 1, 1)], 1)
+        self.register_buffer("in_scale", scale, persistent=False)
+        self.register_buffer("in_shift", shift, persistent=False)
         self.backbone = ResNet(config.block, config.layers, config.widths, config.stem)
         if config.backbone_weights:
             load_torchvision_weights(self.backbone, config.backbone_weights)
@@ -280,6 +303,8 @@ class SurfaceNetGenerator(nn.Module):
         self.encoder_skips = config.encoder_skips
         #: decoder weight key -> its input channels without encoder skips (the rest read the skips).
         self.grown_inputs: dict[str, int] = {}
+        #: weight key -> (its input-channel dim, where its light channels start): they are last.
+        self.light_inputs: dict[str, tuple[int, int]] = {}
         if self.learned:
             widths = (config.aspp_channels, *config.decoder_channels)
             self.decoder = nn.ModuleList(UpBlock(widths[i] + skip, widths[i + 1], res[i]) for i in range(3))
@@ -296,6 +321,30 @@ class SurfaceNetGenerator(nn.Module):
         self.heads = nn.ModuleDict(
             {name: nn.Conv2d(features, MAPS[name].channels, config.head_kernel, padding=pad) for name in MAP_NAMES}
         )
+        if self.light_channels:
+            self._add_light_inputs()
+
+    def _add_light_inputs(self) -> None:
+        """Zero weights for the light channels on every layer that reads the input: the stem and,
+        with input skips, each decoder stage and refine block (as their last input channels).
+
+        Added after everything else is built and drawn from no RNG, so the rest is initialised
+        exactly as without them, and the output is the generator's without light channels until
+        training moves these weights (they get gradients: their inputs are not zero)."""
+        n = self.light_channels
+        layers: list[tuple[str, nn.Module, int]] = [("backbone.conv1.weight", self.backbone.conv1, 1)]
+        if self.input_skips:
+            for i, block in enumerate(self.decoder):
+                # ConvTranspose2d weights are (in, out, kh, kw), Conv2d's (out, in, kh, kw).
+                layers.append((f"decoder.{i}.up.weight", block.up, 0) if self.learned
+                              else (f"decoder.{i}.conv.weight", block.conv, 1))
+            layers += [(f"refine.{i}.conv.weight", block.conv, 1) for i, block in enumerate(self.refine)]
+        for key, layer, dim in layers:
+            self.light_inputs[key] = (dim, layer.in_channels)
+            shape = list(layer.weight.shape)
+            shape[dim] = n
+            layer.weight = nn.Parameter(torch.cat([layer.weight.detach(), layer.weight.new_zeros(shape)], dim))
+            layer.in_channels += n
 
     def _add_encoder_skips(self, channels: int) -> None:
         """Projections of layer1 (H/4) and the stem (H/2) for decoder stages 1 and 2 (whose input is
@@ -323,21 +372,28 @@ class SurfaceNetGenerator(nn.Module):
 
     def _cat(self, feat: torch.Tensor, image: torch.Tensor, factor: int,
              encoded: torch.Tensor | None = None) -> torch.Tensor:
-        # Order [features, photo, encoder skip]: the encoder skip's channels come last, so the
-        # weights of a generator without them are a leading slice (see expand_state_dict).
+        # Order [features, photo, encoder skip, light]: the later additions come last, so the
+        # weights of a generator without them are leading slices (see expand_state_dict).
         parts = [feat]
+        photo = image[:, :3] if self.light_channels else image
         if self.input_skips:
-            parts.append(_area_down(image, factor).to(feat.dtype))
+            parts.append(_area_down(photo, factor).to(feat.dtype))
         if encoded is not None:
             parts.append(encoded.to(feat.dtype))
+        if self.input_skips and self.light_channels:
+            parts.append(_area_down(image[:, 3:], factor).to(feat.dtype))
         return torch.cat(parts, dim=1) if len(parts) > 1 else feat
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         if not (torch.onnx.is_in_onnx_export() or torch.compiler.is_compiling() or torch.jit.is_tracing()):
-            if image.ndim != 4 or image.shape[1] != 3:
-                raise ValueError(f"generator input must be (B, 3, H, W), got {tuple(image.shape)}")
+            channels = (3, 3 + self.light_channels) if self.light_channels else (3,)
+            if image.ndim != 4 or image.shape[1] not in channels:
+                want = " or ".join(f"(B, {c}, H, W)" for c in channels)
+                raise ValueError(f"generator input must be {want}, got {tuple(image.shape)}")
             if image.shape[2] % 8 or image.shape[3] % 8:
                 raise ValueError(f"generator input H and W must be multiples of 8, got {tuple(image.shape[2:])}")
+            if image.shape[1] == 3 and self.light_channels:
+                image = with_light(image, None, self.light_channels)
         x = image * self.in_scale + self.in_shift
         if self.encoder_skips:
             half, quarter, deep = self.backbone.forward_pyramid(x)
@@ -373,39 +429,65 @@ def zero_unreached_aspp_taps(state: Mapping[str, torch.Tensor], config: Mapping[
     return zero_unreached_taps(state, "aspp.0.", rates, crop_size // OUTPUT_STRIDE)
 
 
-def expand_state_dict(state: Mapping[str, torch.Tensor], model: SurfaceNetGenerator) -> dict[str, torch.Tensor]:
-    """The weights of a generator without encoder skips, for ``model`` (the same with them).
+def with_light(image: torch.Tensor, light: torch.Tensor | None, channels: int) -> torch.Tensor:
+    """The input of a generator with ``channels`` light channels: ``image`` ``(B, 3, H, W)`` and
+    ``light`` ``(B, channels, H, W)`` concatenated; ``None`` (light unknown) gives zeros."""
+    if light is None:
+        light = image.new_zeros((image.shape[0], channels, *image.shape[2:]))
+    return torch.cat([image, light.to(image.dtype)], 1)
 
-    Every key of ``state`` keeps its value; the decoder weights that ``model`` widened for the
-    skips get ``state``'s values in their leading input channels and zeros in the new ones; the
-    projections (``encoder_proj.*``) keep ``model``'s own initial values. The result loads into
-    ``model`` strictly and computes what ``state`` computes without the skips (float rounding
-    aside), in eval and in training mode.
+
+def expand_state_dict(state: Mapping[str, torch.Tensor], model: SurfaceNetGenerator) -> dict[str, torch.Tensor]:
+    """The weights of a generator without encoder skips and/or light channels, for ``model``
+    (the same with them).
+
+    Every key of ``state`` keeps its value; the weights that ``model`` widened get ``state``'s
+    values on the input channels ``state`` has and zeros on the new ones (encoder-skip and light
+    inputs, each in its place); the projections (``encoder_proj.*``) keep ``model``'s own initial
+    values where ``state`` has none. The result loads into ``model`` strictly and computes what
+    ``state`` computes (float rounding aside, the light channels of any value), in eval and in
+    training mode.
 
     Raises:
         ValueError: ``state`` differs from ``model`` in anything else (naming the first keys),
-            or ``model`` has no encoder skips.
+            or ``model`` has neither encoder skips nor light channels.
     """
-    if not model.grown_inputs:
-        raise ValueError("the model has no encoder skips to expand into")
+    if not model.grown_inputs and not model.light_inputs:
+        raise ValueError("the model has no encoder skips or light channels to expand into")
     own = model.state_dict()
     new_keys = {k for k in own if k.startswith("encoder_proj.")}
     missing = sorted(set(own) - set(state) - new_keys)
     unexpected = sorted(set(state) - set(own))
     if missing or unexpected:
         raise ValueError(f"missing keys {missing[:4]}, unexpected keys {unexpected[:4]}")
+    has_skips = any(k.startswith("encoder_proj.") for k in state)
+    stem = "backbone.conv1.weight"
+    has_light = model.light_channels > 0 and state[stem].shape[1] == own[stem].shape[1]
     out: dict[str, torch.Tensor] = {}
     for key, target in own.items():
         if key in new_keys and key not in state:
             out[key] = target.clone()
             continue
         value = state[key]
-        if key in model.grown_inputs:
-            old = model.grown_inputs[key]
-            if tuple(value.shape) != (old, *target.shape[1:]):
-                raise ValueError(f"{key}: shape {tuple(value.shape)}, expected ({old}, {', '.join(map(str, target.shape[1:]))})")
+        if key in model.grown_inputs or key in model.light_inputs:
+            dim, light_start = model.light_inputs.get(key, (0, target.shape[0]))
+            base = model.grown_inputs.get(key, light_start)
+            # Input-channel segments of the target: [0, base) the plain inputs, [base, light_start)
+            # the encoder skip, [light_start, end) the light; the state has the first and those
+            # of the others it was trained with, in the same order.
+            segments = [(0, base), *([(base, light_start)] if has_skips else []),
+                        *([(light_start, target.shape[dim])] if has_light else [])]
+            width = sum(b - a for a, b in segments)
+            if value.shape[dim] != width or value.dim() != target.dim() or any(
+                    value.shape[d] != target.shape[d] for d in range(target.dim()) if d != dim):
+                expected = list(target.shape)
+                expected[dim] = width
+                raise ValueError(f"{key}: shape {tuple(value.shape)}, expected ({', '.join(map(str, expected))})")
             grown = torch.zeros_like(target)
-            grown[:old] = value.to(target.dtype)
+            at = 0
+            for a, b in segments:
+                grown.narrow(dim, a, b - a).copy_(value.narrow(dim, at, b - a))
+                at += b - a
             out[key] = grown
         elif tuple(value.shape) != tuple(target.shape):
             raise ValueError(f"{key}: shape {tuple(value.shape)} does not fit {tuple(target.shape)}")
