@@ -76,6 +76,10 @@ def test_every_tile_knows_where_the_flash_is(light_model, flips):
     maps, grid = estimate_maps(light_model, photo.copy(), tile=32, overlap=8, flips=flips, flash=flash)
     assert grid.count > 4
     np.testing.assert_allclose(maps["normal"], _expected_normals(height, width, flash), atol=2e-3)
+    # Multi-scale: the coarse passes get the channels area-averaged with the photo, which for
+    # channels linear in the position are the channels of the coarse grid (the same flash).
+    multi, _ = estimate_maps(light_model, photo.copy(), tile=32, overlap=8, flips=flips, flash=flash, scales=(1, 2))
+    np.testing.assert_allclose(multi["normal"], _expected_normals(height, width, flash), atol=2e-3)
     # Light unknown: zeros in, flat normals out.
     flat, _ = estimate_maps(light_model, photo.copy(), tile=32, overlap=8, flips=flips, flash=None)
     np.testing.assert_allclose(flat["normal"], np.broadcast_to([0.0, 0.0, 1.0], flat["normal"].shape), atol=1e-5)
