@@ -74,6 +74,7 @@ __all__ = [
     "HEIGHT_PRIOR",
     "LOBE_ONLY_CONFIDENCE",
     "DEFAULT_MIN_CONFIDENCE",
+    "MIN_SIDE",
 ]
 
 #: The model contract's name for the encoding of :func:`light_channels`.
@@ -93,6 +94,8 @@ HEIGHT_RANGE: tuple[float, float] = (0.3, 3.0)
 HEIGHT_PRIOR: tuple[float, float] = (0.75, 0.3)
 #: Largest confidence of a fit whose flash shows as a specular lobe only (no Lambertian falloff).
 LOBE_ONLY_CONFIDENCE: float = 0.6
+#: Photos with fewer pixels than this on a side get no estimate (None).
+MIN_SIDE: int = 8
 #: Default ``min_confidence`` of :func:`estimate_flash` (tuned on renders: flash vs natural light).
 DEFAULT_MIN_CONFIDENCE: float = 0.5
 
@@ -210,8 +213,6 @@ def _check_image(image: object) -> np.ndarray:
         raise ValueError(f"estimate_flash: image must be (H, W, 3) linear RGB, got shape {image.shape}")
     if not np.issubdtype(image.dtype, np.floating):
         raise ValueError(f"estimate_flash: image must be float linear RGB in [0, 1], got dtype {image.dtype}")
-    if min(image.shape[:2]) < 8:
-        raise ValueError(f"estimate_flash: image is too small to locate a flash ({image.shape[1]}×{image.shape[0]} px; need ≥ 8 px a side)")
     return image
 
 
@@ -620,11 +621,12 @@ def estimate_flash(image: np.ndarray, *, min_confidence: float = DEFAULT_MIN_CON
 
     Returns:
         A :class:`FlashEstimate` in photo pixels, or None when no co-located flash is found
-        (natural or flat lighting, a gradient, a black or mostly clipped photo; confidence 0,
-        whatever ``min_confidence``) or its confidence is below ``min_confidence``.
+        (natural or flat lighting, a gradient, a black or mostly clipped photo, fewer than
+        :data:`MIN_SIDE` pixels a side; confidence 0, whatever ``min_confidence``) or its
+        confidence is below ``min_confidence``.
 
     Raises:
-        ValueError: not an ``(H, W, 3)`` float array, smaller than 8 px a side, non-finite values
+        ValueError: not an ``(H, W, 3)`` float array, non-finite values
             (among the pixels it samples), or ``min_confidence`` outside [0, 1].
 
     Accuracy on whole-photo renders of 109 procedural, scanned and des19 materials (the des19
@@ -634,7 +636,12 @@ def estimate_flash(image: np.ndarray, *, min_confidence: float = DEFAULT_MIN_CON
     """
     if not 0.0 <= float(min_confidence) <= 1.0:
         raise ValueError(f"estimate_flash: min_confidence must be in [0, 1], got {min_confidence}")
-    fit = _fit(_check_image(image))
+    image = _check_image(image)
+    if min(image.shape[:2]) < MIN_SIDE:
+        # Too few pixels to tell a falloff from texture: "light unknown", as for any photo
+        # without a flash found (capture runs such photos all the same).
+        return None
+    fit = _fit(image)
     if fit is None:
         return None
     conf = _confidence(fit)

@@ -240,13 +240,18 @@ def test_no_flash_gives_none(make):
         (np.zeros((32, 32), np.float32), r"must be \(H, W, 3\)"),
         (np.zeros((32, 32, 4), np.float32), r"must be \(H, W, 3\)"),
         (np.zeros((32, 32, 3), np.uint8), "got dtype uint8"),
-        (np.zeros((4, 32, 3), np.float32), "too small"),
         ([[0.0, 0.0, 0.0]], "must be a numpy array"),
     ],
 )
 def test_bad_images_raise(image, message):
     with pytest.raises(ValueError, match=message):
         estimate_flash(image)
+
+
+def test_photos_too_small_to_tell_have_no_flash():
+    img = flash_photo(64, 64, 32.0, 32.0, 50.0)
+    assert estimate_flash(img) is not None
+    assert estimate_flash(np.ascontiguousarray(img[:7])) is None
 
 
 def test_non_finite_values_raise():
