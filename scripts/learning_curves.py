@@ -7,6 +7,7 @@ a training recipe by curves at equal budget (docs/training-log.md).
 
     python scripts/learning_curves.py runs/curves/a runs/curves/b --labels A,B -o docs/images/curves.png
     python scripts/learning_curves.py runs/curves/a --group pbr    # one validation group's metrics
+    python scripts/learning_curves.py runs/curves/a runs/curves/b --offsets 0,118020  # b branched from a
 """
 
 from __future__ import annotations
@@ -59,14 +60,23 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--labels", default=None, help="comma-separated names, one per run")
     parser.add_argument("-o", "--out", type=Path, default=None, help="PNG to write")
     parser.add_argument("--group", default="all", help="validation group to report: all (default), des19, pbr")
+    parser.add_argument("--offsets", default=None,
+                        help="comma-separated samples to add to each run's axis (a run branched from "
+                             "another with --init-from: the parent's samples at the branch point)")
     args = parser.parse_args(argv)
     labels = args.labels.split(",") if args.labels else [run.name for run in args.runs]
     if len(labels) != len(args.runs):
         parser.error("--labels needs one name per run")
+    try:
+        offsets = [int(v) for v in args.offsets.split(",")] if args.offsets else [0] * len(args.runs)
+    except ValueError:
+        parser.error(f"--offsets needs integers, got {args.offsets!r}")
+    if len(offsets) != len(args.runs):
+        parser.error("--offsets needs one number per run")
     curves = {}
-    for label, run in zip(labels, args.runs, strict=True):
+    for label, run, offset in zip(labels, args.runs, offsets, strict=True):
         try:
-            curves[label] = read_curve(run, args.group)
+            curves[label] = [{**p, "samples": p["samples"] + offset} for p in read_curve(run, args.group)]
         except (OSError, json.JSONDecodeError, KeyError) as exc:
             print(f"error: {run}: cannot read its metrics ({exc})", file=sys.stderr)
             return 1
@@ -89,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
                 ys = [p[light][key] for p in points if light in p]
                 ax.plot(xs, ys, marker="o", label=label)
             ax.set_title(title if args.group == "all" else f"{title}, {args.group}")
-            ax.set_xlabel("samples seen in the run")
+            ax.set_xlabel("samples seen in the run" + (" (branches from their parent's point)" if any(offsets) else ""))
             ax.grid(alpha=0.3)
         axes.flat[0].legend()
         args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -49,6 +49,11 @@ def test_curves_count_samples_from_the_run_s_first_step_and_plot(tmp_path, capsy
     table = capsys.readouterr().out
     assert "| A | 18 | 3 |" in table and "| B | 20 | 4605 |" in table
     assert script.main([str(tmp_path / "missing")]) == 1
+    # A branch drawn from its parent's point: its samples shifted by the offset.
+    assert script.main([str(tmp_path / "a"), str(tmp_path / "b"), "--offsets", "0,1000"]) == 0
+    assert "| b | 1,008 | 4602 |" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        script.main([str(tmp_path / "a"), "--offsets", "1,2"])
     # Logged every 10 steps from step 10: the run started at step 0.
     write_run(tmp_path / "c", first_step=10, batch=6, log_every=10)
     assert [p["samples"] for p in script.read_curve(tmp_path / "c")] == [30 * 6, 60 * 6]
