@@ -58,6 +58,7 @@ Numpy-only: part of the capture path.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -85,7 +86,7 @@ from .conventions import (
 from .errors import ImageWriteError, InputError, ModelError
 from .height import height_from_normals, normalise_height
 from .io import get_format, is_readable_image, read_image, remove_stale_partials, temp_path, write_map
-from .light import FlashEstimate, estimate_flash, light_channels
+from .light import LIGHT_MODES, FlashEstimate, estimate_flash, light_channels
 from .material_files import material_filename, material_maps, parse_materials, write_material
 from .multiscale import area_resize, blend_normals, check_scales, pyramid_shapes
 from .pbr import ORM_OCCLUSION, diffuse_specular_to_metal_rough, pack_orm
@@ -173,10 +174,6 @@ class CaptureOptions:
     materials: tuple[str, ...] = ()
     scales: tuple[int, ...] = (1,)
     light: str = "auto"
-
-
-#: ``CaptureOptions.light``: how a model with light channels learns where the flash is.
-LIGHT_MODES: tuple[str, ...] = ("auto", "none")
 
 
 @dataclass(frozen=True)
@@ -843,9 +840,7 @@ def capture_image(
         metadata["scales"] = ",".join(map(str, options.scales))
     found = None
     if generator.contract.input.light_channels:
-        found = None if flash is None else {k: round(float(v), 2) for k, v in
-                                            (("x", flash.x), ("y", flash.y), ("height", flash.height),
-                                             ("confidence", flash.confidence))}
+        found = None if flash is None else {k: round(float(v), 2) for k, v in dataclasses.asdict(flash).items()}
         metadata["flash"] = "none" if found is None else ",".join(f"{k}={v}" for k, v in found.items())
     _write_all(maps, planned, options, metadata, map_metadata, stem=entry.path.stem)
     return CaptureRecord(entry.source, "ok", outputs, time.perf_counter() - start,

@@ -66,6 +66,7 @@ from .colorspace import REC709_LUMA
 __all__ = [
     "LIGHT_ENCODING",
     "LIGHT_CHANNELS",
+    "LIGHT_MODES",
     "FlashEstimate",
     "estimate_flash",
     "light_channels",
@@ -81,6 +82,9 @@ __all__ = [
 LIGHT_ENCODING = "flash-offset"
 #: Channels of :func:`light_channels`.
 LIGHT_CHANNELS = 3
+#: How capture tells a model with light channels where the flash is: ``auto`` estimates it
+#: (:func:`estimate_flash`), ``none`` says the light is unknown.
+LIGHT_MODES: tuple[str, ...] = ("auto", "none")
 
 #: The foot point is searched up to this fraction of the long side beyond each border.
 SEARCH_MARGIN: float = 0.5

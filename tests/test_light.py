@@ -110,22 +110,17 @@ def test_flash_estimate_validates(kwargs, message):
 # ------------------------------------------------------------------------------ estimate_flash
 
 
-def test_recovers_a_centred_flash():
-    img = flash_photo(256, 256, 128.0, 128.0, 190.0)
-    est = estimate_flash(img)
+@pytest.mark.parametrize(("rows", "cols", "cx", "cy", "h"), [
+    (256, 256, 128.0, 128.0, 190.0),   # centred
+    (300, 400, 110.0, 210.0, 260.0),   # off centre, non-square: the axes must not be swapped
+    (900, 1200, 700.0, 380.0, 800.0),  # through the block downsampling: answers in photo pixels
+])
+def test_recovers_a_flash_in_photo_pixels(rows, cols, cx, cy, h):
+    est = estimate_flash(flash_photo(rows, cols, cx, cy, h))
     assert est is not None
-    assert foot_error(est, 128.0, 128.0, 190.0) < 0.01
-    assert abs(math.log(est.height / 190.0)) < 0.02
-    assert est.confidence > 0.9
-
-
-def test_recovers_an_off_centre_flash_in_a_non_square_photo():
-    # 300 rows × 400 columns: the axes must not be swapped, heights are in photo pixels.
-    img = flash_photo(300, 400, 110.0, 210.0, 260.0)
-    est = estimate_flash(img)
-    assert est is not None
-    assert foot_error(est, 110.0, 210.0, 260.0) < 0.01
-    assert abs(math.log(est.height / 260.0)) < 0.02
+    assert foot_error(est, cx, cy, h) < 0.01
+    assert abs(math.log(est.height / h)) < 0.02
+    assert est.confidence > 0.9 or (rows, cols) != (256, 256)
 
 
 @pytest.mark.parametrize(("cx", "cy", "h"), [(280.0, 128.0, 120.0), (-30.0, 60.0, 150.0)])
@@ -156,15 +151,6 @@ def test_clean_photo_heights_beat_the_prior(h):
     assert est is not None
     assert foot_error(est, 128.0, 140.0, h) < 0.01
     assert abs(math.log(est.height / h)) < 0.02
-
-
-def test_large_photo_is_measured_in_its_own_pixels():
-    # 1200 × 900 goes through the block downsampling; the answer must come back in photo pixels.
-    img = flash_photo(900, 1200, 700.0, 380.0, 800.0)
-    est = estimate_flash(img)
-    assert est is not None
-    assert foot_error(est, 700.0, 380.0, 800.0) < 0.01
-    assert abs(math.log(est.height / 800.0)) < 0.02
 
 
 def test_horizontal_flip_mirrors_the_foot_point():

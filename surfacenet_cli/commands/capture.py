@@ -16,6 +16,7 @@ import click
 
 from ..conventions import DEFAULT_WORKFLOW, NORMAL_CONVENTIONS, OUTPUT_MAP_NAMES, WORKFLOWS
 from ..io import FORMATS
+from ..light import LIGHT_MODES
 
 _WORKFLOW_HELP = "; ".join(f"{name}: {','.join(maps)}" for name, maps in WORKFLOWS.items())
 
@@ -101,7 +102,7 @@ def _one_line(source: str, message: str) -> str:
                    "(e.g. 1,2,4) and blend the normals as a pyramid (fine detail from the full-resolution "
                    "pass, broad relief from the coarse ones); the other maps stay full resolution. For relief "
                    "much wider than the model's training material. Costs about 1/S² more per scale.")
-@click.option("--light", type=click.Choice(["auto", "none"]), default="auto", show_default=True,
+@click.option("--light", type=click.Choice(LIGHT_MODES), default="auto", show_default=True,
               help="For models that take the flash's position (light channels): auto finds the flash in "
                    "each photo from its highlight and falloff; none tells the model the light is unknown "
                    "(photos under daylight or lamps, or when --json shows a wrong flash). Other models ignore it.")

@@ -246,10 +246,8 @@ def _calibration_inputs(kind: str, count: int, size: int = 256, seed: int = 7,
     if kind == "random":
         rng = np.random.default_rng(seed)
         return [rng.uniform(-1, 1, size=(1, 3 + light_channels, size, size)).astype(np.float32) for _ in range(count)]
-    from ..colorspace import srgb_to_linear
-    from ..light import estimate_flash
-    from ..light import light_channels as capture_light
     from .datasets import ProceduralDataset
+    from .validation import capture_light_channels
 
     stream = iter(ProceduralDataset(size=size, crop_size=size, seed=seed, image="render"))
     out = []
@@ -257,9 +255,7 @@ def _calibration_inputs(kind: str, count: int, size: int = 256, seed: int = 7,
         photo = next(stream)["image"].numpy()
         x = photo * 2.0 - 1.0
         if light_channels:
-            linear = srgb_to_linear(np.ascontiguousarray(photo.transpose(1, 2, 0))).astype(np.float32)
-            light = capture_light(size, size, estimate_flash(linear)).transpose(2, 0, 1)
-            x = np.concatenate([x, light])
+            x = np.concatenate([x, capture_light_channels(photo)])
         out.append(x[None].astype(np.float32))
     return out
 

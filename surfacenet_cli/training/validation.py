@@ -20,7 +20,7 @@ from ..conventions import CHANNEL_SLICES
 from ..errors import InputError
 from .step import precision_ctx
 
-__all__ = ["ValidationSet", "build_validation_set", "evaluate_generator", "snapshot_indices",
+__all__ = ["ValidationSet", "build_validation_set", "capture_light_channels", "evaluate_generator", "snapshot_indices",
            "write_contact_sheet"]
 
 
@@ -90,17 +90,19 @@ def build_validation_set(split: Mapping[str, Any] | None, root: Path, *, dataset
             images.append(_square(photo, size, svbrdf=False).clamp(0, 1))
             maps.append(_square(stacked, size, svbrdf=True))
     return ValidationSet(names, lights, groups, torch.stack(images).to(device), torch.stack(maps).to(device),
-                         torch.stack([_capture_light(image) for image in images]).to(device))
+                         torch.stack([torch.from_numpy(capture_light_channels(image.numpy())) for image in images])
+                         .to(device))
 
 
-def _capture_light(image: torch.Tensor) -> torch.Tensor:
-    """``(3, s, s)`` light channels of an sRGB ``(3, s, s)`` photo, estimated as capture does."""
+def capture_light_channels(photo: np.ndarray) -> np.ndarray:
+    """``(3, H, W)`` float32 light channels of an sRGB ``(3, H, W)`` photo in [0, 1], estimated
+    as capture estimates them (:func:`surfacenet_cli.light.estimate_flash`; zeros: none found)."""
     from ..colorspace import srgb_to_linear
     from ..light import estimate_flash, light_channels
 
-    linear = srgb_to_linear(image.permute(1, 2, 0).numpy().astype(np.float32)).astype(np.float32)
+    linear = srgb_to_linear(np.ascontiguousarray(photo.transpose(1, 2, 0), dtype=np.float32)).astype(np.float32)
     channels = light_channels(*linear.shape[:2], estimate_flash(linear))
-    return torch.from_numpy(np.ascontiguousarray(channels.transpose(2, 0, 1)))
+    return np.ascontiguousarray(channels.transpose(2, 0, 1))
 
 
 @torch.no_grad()
