@@ -13,6 +13,8 @@ DATA   ?= ../shared/data
 MODEL  ?= models/surfacenet-compact.onnx
 # The commit whose training loop and compact-cpu preset trained 0.2.1 (make bench-train's baseline).
 BASELINE ?= 4791bc1
+# The model `make bench` times beside MODEL (0.2.1's, as its release commit has it).
+BENCH_BASELINE ?= 1896c16:models/surfacenet-compact.onnx
 # make train: the preset's run in $(RUN), resumed when it has a checkpoint, else started from $(INIT)
 # (INIT= trains from scratch). make train-gpu: the same recipe on a CUDA GPU (preset compact-gpu).
 PRESET ?= compact-cpu
@@ -55,7 +57,7 @@ lint: install
 	$(BIN)/ruff check surfacenet_cli tests benchmarks scripts setup.py
 
 bench: install
-	$(PY) benchmarks/bench_capture.py --model $(MODEL)
+	$(PY) benchmarks/bench_capture.py --model $(MODEL) $(if $(BENCH_BASELINE),--model $(BENCH_BASELINE))
 	$(PY) benchmarks/bench_synth.py
 
 train: install

@@ -9,14 +9,20 @@ write); ``wall s`` adds start-up and model loading.
 Usage::
 
     python benchmarks/bench_capture.py --model models/surfacenet-compact.onnx [--big] [--threads N]
+    python benchmarks/bench_capture.py --model models/surfacenet-compact.onnx \
+        --model 1896c16:models/surfacenet-compact.onnx      # beside the model of a commit (0.2.1)
 
-Sizes 512², 1024², 2048², 4096² (and 8192² with ``--big``). Exits 1 with a message when the model
-file does not exist.
+Sizes 512², 1024², 2048², 4096² (and 8192² with ``--big``). With several ``--model`` (a path, or
+``REV:PATH`` for the file as a git commit has it), every size runs each model in turn, each at
+its own tile advice unless ``--tile``/``--overlap`` say otherwise, and a last table gives each
+model's capture time and peak RSS as a ratio to the first model's. Exits 1 with a message when a
+model file does not exist.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import subprocess
@@ -69,9 +75,34 @@ def run_one(photo: Path, out_dir: Path, model: Path, extra: list[str]) -> dict:
             "rss_mib": usage.ru_maxrss / 1024.0}  # Linux: ru_maxrss is in KiB
 
 
+def resolve_model(spec: str, tmp: Path) -> Path:
+    """``PATH``, or ``REV:PATH`` extracted from git into ``tmp``; SystemExit with a message when absent."""
+    path = Path(spec)
+    if path.is_file():
+        return path
+    rev, sep, inner = spec.partition(":")
+    if sep and rev and inner:
+        blob = subprocess.run(["git", "show", f"{rev}:{inner}"], cwd=REPO, capture_output=True)
+        if blob.returncode == 0:
+            out = tmp / f"{rev}_{Path(inner).name}"
+            out.write_bytes(blob.stdout)
+            return out
+        raise SystemExit(f"bench_capture: model {spec}: not in git ({blob.stderr.decode().strip()})")
+    raise SystemExit(f"bench_capture: model {spec} does not exist; train and export one first (or pass --model PATH)")
+
+
+def model_advice(path: Path) -> str:
+    """The model's tile advice as ``tile/overlap`` (read from its contract, numpy-only)."""
+    from surfacenet_cli.session import load_generator
+
+    generator = load_generator(path, threads=1)
+    return f"{generator.contract.tile_size}/{generator.contract.tile_overlap}"
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--model", type=Path, required=True, help="ONNX generator to benchmark")
+    parser.add_argument("--model", action="append", required=True,
+                        help="ONNX generator to benchmark: a path or REV:PATH (repeat to compare; ratios to the first)")
     parser.add_argument("--big", action="store_true", help="also run 8192x8192")
     parser.add_argument("--sizes", type=int, nargs="*", help="override the sizes (pixels per side)")
     parser.add_argument("--threads", type=int, default=0, help="onnxruntime threads (0: all cores)")
@@ -81,31 +112,55 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--format", default="png", help="output format passed to capture (default png)")
     args = parser.parse_args(argv)
 
-    if not args.model.is_file():
-        print(f"bench_capture: model {args.model} does not exist; train and export one first "
-              f"(or pass --model PATH)", file=sys.stderr)
-        return 1
     sizes = tuple(args.sizes) if args.sizes else SIZES + (BIG if args.big else ())
     extra = ["--threads", str(args.threads), "--format", args.format]
     for flag in ("tile", "overlap", "batch"):
         if getattr(args, flag) is not None:
             extra += [f"--{flag}", str(getattr(args, flag))]
 
-    print(f"model {args.model} ({args.model.stat().st_size / 2**20:.1f} MiB), format {args.format}, "
-          f"threads {args.threads or 'all'} of {os.cpu_count()} CPUs")
-    header = f"{'size':>11} {'tiles':>6} {'wall s':>8} {'capture s':>10} {'Mpx/s':>7} {'peak RSS MiB':>13}"
-    print(header)
-    print("-" * len(header))
     with tempfile.TemporaryDirectory(prefix="bench_capture_") as tmp:
         tmp_path = Path(tmp)
+        try:
+            resolved = [resolve_model(spec, tmp_path) for spec in args.model]
+        except SystemExit as exc:
+            print(exc, file=sys.stderr)
+            return 1
+        # The same file twice (the shipped model is still the baseline) is timed once.
+        specs, models, seen = [], [], set()
+        for spec, model in zip(args.model, resolved, strict=True):
+            digest = hashlib.sha256(model.read_bytes()).hexdigest()
+            if digest in seen:
+                print(f"model {spec} is the same file as an earlier --model; timed once")
+                continue
+            seen.add(digest)
+            specs.append(spec)
+            models.append(model)
+        print(f"format {args.format}, threads {args.threads or 'all'} of {os.cpu_count()} CPUs")
+        for k, (spec, model) in enumerate(zip(specs, models, strict=True)):
+            print(f"model {k + 1}: {spec} ({model.stat().st_size / 2**20:.1f} MiB, tile advice {model_advice(model)})")
+        header = (f"{'size':>11} {'model':>6} {'tiles':>6} {'wall s':>8} {'capture s':>10} {'Mpx/s':>7} "
+                  f"{'peak RSS MiB':>13}")
+        print(header)
+        print("-" * len(header))
+        rows: dict[int, list[dict]] = {}
         for size in sizes:
             photo = tmp_path / f"photo_{size}.jpg"
             synthetic_photo(photo, size)
-            row = run_one(photo, tmp_path / f"out_{size}", args.model, extra)
             mpx = size * size / 1e6
-            print(f"{f'{size}x{size}':>11} {row['tiles']:>6} {row['wall']:>8.2f} {row['capture']:>10.2f} "
-                  f"{mpx / row['capture']:>7.2f} {row['rss_mib']:>13.0f}", flush=True)
+            for k, model in enumerate(models):
+                row = run_one(photo, tmp_path / f"out_{size}_{k}", model, extra)
+                rows.setdefault(size, []).append(row)
+                print(f"{f'{size}x{size}':>11} {k + 1:>6} {row['tiles']:>6} {row['wall']:>8.2f} "
+                      f"{row['capture']:>10.2f} {mpx / row['capture']:>7.2f} {row['rss_mib']:>13.0f}", flush=True)
             photo.unlink()
+    if len(models) > 1:
+        print("\nratio to model 1 (capture s, peak RSS):")
+        for size, per_model in rows.items():
+            first = per_model[0]
+            ratios = "  ".join(f"model {k + 1}: {row['capture'] / first['capture']:.2f}x time, "
+                               f"{row['rss_mib'] / first['rss_mib']:.2f}x RSS"
+                               for k, row in enumerate(per_model) if k > 0)
+            print(f"{f'{size}x{size}':>11}  {ratios}")
     return 0
 
 

@@ -86,7 +86,7 @@ from .conventions import (
 from .errors import ImageWriteError, InputError, ModelError
 from .height import height_from_normals, normalise_height
 from .io import get_format, is_readable_image, read_image, remove_stale_partials, temp_path, write_map
-from .light import LIGHT_MODES, FlashEstimate, estimate_flash, light_channels
+from .light import LIGHT_MODES, FlashEstimate, estimate_flash, light_field
 from .material_files import material_filename, material_maps, parse_materials, write_material
 from .multiscale import area_resize, blend_normals, check_scales, pyramid_shapes
 from .pbr import ORM_OCCLUSION, diffuse_specular_to_metal_rough, pack_orm
@@ -654,8 +654,11 @@ def pass_grids(generator: Generator, height: int, width: int, *, maps: Sequence[
 
 
 def _run_pass(generator: Generator, image: np.ndarray, grid: TileGrid, maps: Sequence[str], *, batch: int,
-              flips: int, on_tile: Callable[[int, int], None] | None) -> dict[str, np.ndarray]:
-    """One tiled pass over ``image`` (preprocessed in place): ``{map: (H, W, C)}`` as :func:`estimate_maps` returns."""
+              flips: int, on_tile: Callable[[int, int], None] | None,
+              light: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None) -> dict[str, np.ndarray]:
+    """One tiled pass over ``image`` (preprocessed in place): ``{map: (H, W, C)}`` as :func:`estimate_maps` returns.
+
+    ``light`` computes a light model's light channels per tile (``tiled_inference``'s ``extra``)."""
     channels, scale, offset = output_affine(generator.contract, maps)
     scale4, offset4 = scale[None, :, None, None], offset[None, :, None, None]
 
@@ -679,7 +682,7 @@ def _run_pass(generator: Generator, image: np.ndarray, grid: TileGrid, maps: Seq
     generator.preprocess(image)
     vector = slice(3, 5) if generator.contract.input.light_channels else None
     stack = tiled_inference(image, grid, flip_averaged(infer, flips, normal, vector), out_channels=len(channels),
-                            batch=batch, on_tile=on_tile)
+                            batch=batch, on_tile=on_tile, extra=light)
     return finish_maps(stack, maps)
 
 
@@ -740,17 +743,13 @@ def estimate_maps(
     height, width = image.shape[:2]
     grids = pass_grids(generator, height, width, maps=maps, scales=scales, tile=tile, overlap=overlap,
                        seamless=seamless)
+    flash_known: FlashEstimate | None = None
     if generator.contract.input.light_channels:
         if isinstance(flash, str):
             if flash != "auto":
                 raise InputError(f"flash must be 'auto', None or a FlashEstimate, got {flash!r}")
             flash = estimate_flash(image)
-        # The light channels travel with the photo through the tiling and the coarse passes
-        # (they are linear in the pixel position, so area averaging keeps them exact).
-        stacked = np.empty((height, width, 3 + generator.contract.input.light_channels), np.float32)
-        stacked[..., :3] = image
-        stacked[..., 3:] = light_channels(height, width, flash)
-        image = stacked
+        flash_known = flash
     # The coarse photos come from the linear photo, before it is preprocessed in place: each one
     # area-averages the previous (what a camera of lower resolution would have integrated).
     photos: list[np.ndarray] = []
@@ -763,13 +762,23 @@ def estimate_maps(
             return None
         return lambda done, _: on_tile(offset + done, total)
 
-    out = _run_pass(generator, image, grids[0], maps, batch=batch, flips=flips, on_tile=progress(0))
+    def light(grid: TileGrid) -> Callable[[np.ndarray, np.ndarray], np.ndarray] | None:
+        # Computed per tile, at the pixel centres of this pass in photo pixels: a photo-sized
+        # stack of them would cost 12 bytes a pixel. A coarse pixel's centre is where the area
+        # average of the photo's (linear) channels would put it, so every pass sees exact values.
+        if not generator.contract.input.light_channels:
+            return None
+        sy, sx = height / grid.height, width / grid.width
+        return lambda rows, cols: light_field(flash_known, (rows + 0.5) * sy, (cols + 0.5) * sx)
+
+    out = _run_pass(generator, image, grids[0], maps, batch=batch, flips=flips, on_tile=progress(0),
+                    light=light(grids[0]))
     if len(grids) > 1:
         levels = [out["normal"]]
         done = grids[0].count
         for photo, grid in zip(photos, grids[1:], strict=True):
             levels.append(_run_pass(generator, photo, grid, ("normal",), batch=batch, flips=flips,
-                                    on_tile=progress(done))["normal"])
+                                    on_tile=progress(done), light=light(grid))["normal"])
             done += grid.count
         del photos
         blend_normals(levels, wrap=seamless, out=out["normal"])

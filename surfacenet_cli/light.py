@@ -70,6 +70,7 @@ __all__ = [
     "FlashEstimate",
     "estimate_flash",
     "light_channels",
+    "light_field",
     "SEARCH_MARGIN",
     "HEIGHT_RANGE",
     "HEIGHT_PRIOR",
@@ -179,20 +180,42 @@ def light_channels(height: int, width: int, flash: FlashEstimate | None, *, dtyp
     for name, n in (("height", height), ("width", width)):
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n <= 0:
             raise ValueError(f"light_channels: {name} must be a positive integer, got {n!r}")
+    rows = np.arange(int(height), dtype=np.float64) + 0.5
+    cols = np.arange(int(width), dtype=np.float64) + 0.5
+    return np.ascontiguousarray(light_field(flash, rows, cols, dtype=dtype).transpose(1, 2, 0))
+
+
+def light_field(flash: FlashEstimate | None, rows: np.ndarray, cols: np.ndarray, *, dtype=np.float32) -> np.ndarray:
+    """The light-offset channels at a grid of points, channels first (one tile's worth, without a photo-sized copy).
+
+    Args:
+        flash: the photo's flash, or None ("light unknown": all zeros).
+        rows: ``(h,)`` the points' ``y`` in photo pixels (``i + 0.5`` is row ``i``'s centre).
+        cols: ``(w,)`` the points' ``x`` in photo pixels.
+        dtype: a float dtype of the result.
+
+    Returns:
+        ``(3, h, w)`` of ``dtype``: ``((flash.x − x) / h, (y − flash.y) / h, 1)`` at every
+        ``(y, x)`` of ``rows × cols``, as :func:`light_channels` defines them.
+
+    Raises:
+        ValueError: a non-float dtype, a ``flash`` of the wrong type or rows/cols that are not 1-D.
+    """
     dt = np.dtype(dtype)
     if not np.issubdtype(dt, np.floating):
         raise ValueError(f"light_channels: dtype must be a float type, got {dt}")
     if flash is not None and not isinstance(flash, FlashEstimate):
         raise ValueError(f"light_channels: flash must be a FlashEstimate or None, got {type(flash).__name__}")
-    out = np.zeros((int(height), int(width), LIGHT_CHANNELS), dtype=dt)
+    rows, cols = np.asarray(rows, dtype=np.float64), np.asarray(cols, dtype=np.float64)
+    if rows.ndim != 1 or cols.ndim != 1:
+        raise ValueError(f"light_field: rows and cols must be 1-D, got shapes {rows.shape} and {cols.shape}")
+    out = np.zeros((LIGHT_CHANNELS, rows.size, cols.size), dtype=dt)
     if flash is None:
         return out
     # float64 offsets, then one cast: float32 pixel indices of an 8k photo lose the half pixel.
-    cols = (flash.x - (np.arange(width, dtype=np.float64) + 0.5)) / flash.height
-    rows = ((np.arange(height, dtype=np.float64) + 0.5) - flash.y) / flash.height
-    out[..., 0] = cols[None, :]
-    out[..., 1] = rows[:, None]
-    out[..., 2] = 1.0
+    out[0] = ((flash.x - cols) / flash.height)[None, :]
+    out[1] = ((rows - flash.y) / flash.height)[:, None]
+    out[2] = 1.0
     return out
 
 

@@ -287,6 +287,20 @@ def blend_tiles(tile_outputs: dict[tuple[int, int], np.ndarray], grid: TileGrid)
     return out
 
 
+def _tile_input(image: np.ndarray, grid: TileGrid, tile: Tile, indices: tuple[np.ndarray, np.ndarray],
+                extra: Callable[[np.ndarray, np.ndarray], np.ndarray] | None) -> np.ndarray:
+    """One tile's network input: the photo's channels, then ``extra``'s (see :func:`tiled_inference`)."""
+    pixels = gather_tile(image, grid, tile, indices)
+    if extra is None:
+        return pixels
+    rows = indices[0][tile.y: tile.y + grid.rows.tile]
+    cols = indices[1][tile.x: tile.x + grid.cols.tile]
+    fields = np.asarray(extra(rows, cols), dtype=np.float32)
+    if fields.ndim != 3 or fields.shape[1:] != pixels.shape[1:]:
+        raise ValueError(f"extra channels have shape {fields.shape}, expected (C, {pixels.shape[1]}, {pixels.shape[2]})")
+    return np.concatenate([pixels, fields])
+
+
 def tiled_inference(
     image: np.ndarray,
     grid: TileGrid,
@@ -295,16 +309,23 @@ def tiled_inference(
     out_channels: int,
     batch: int = 1,
     on_tile: Callable[[int, int], None] | None = None,
+    extra: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
 ) -> np.ndarray:
     """Run ``infer`` over the grid's tiles in batches and blend the results.
 
     Args:
-        image: ``(H, W, C_in)`` float32, already in the model's input domain.
+        image: ``(H, W, C_img)`` float32, already in the model's input domain.
         grid: from :func:`plan_tiles` with ``grid.height, grid.width == H, W``.
-        infer: ``(B, C_in, tile_h, tile_w) float32 -> (B, out_channels, tile_h, tile_w)``.
+        infer: ``(B, C_in, tile_h, tile_w) float32 -> (B, out_channels, tile_h, tile_w)``;
+            ``C_in`` is ``C_img`` plus ``extra``'s channels.
         out_channels: channels of ``infer``'s output.
         batch: tiles per ``infer`` call (memory grows linearly with it).
         on_tile: called as ``on_tile(done, total)`` after every batch.
+        extra: input channels computed per tile instead of stored with the photo (fields of the
+            pixel position, such as :func:`surfacenet_cli.light.light_field`):
+            ``extra(rows, cols)`` gets the image row and column each tile pixel shows (``(tile_h,)``
+            and ``(tile_w,)`` int64, the padding already applied) and returns
+            ``(C_extra, tile_h, tile_w)`` float32, appended after the image's channels.
 
     Returns:
         ``(H, W, out_channels)`` float32 blend of the tile outputs (a channels-last view of a
@@ -324,7 +345,7 @@ def tiled_inference(
     done = 0
     for b0 in range(0, len(tiles), batch):
         chunk = tiles[b0: b0 + batch]
-        inputs = np.stack([gather_tile(image, grid, t, indices) for t in chunk]).astype(np.float32, copy=False)
+        inputs = np.stack([_tile_input(image, grid, t, indices, extra) for t in chunk]).astype(np.float32, copy=False)
         outputs = np.asarray(infer(inputs))
         expected = (len(chunk), out_channels, *grid.tile_shape)
         if outputs.shape != expected:

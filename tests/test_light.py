@@ -18,7 +18,9 @@ from surfacenet_cli.light import (
     FlashEstimate,
     estimate_flash,
     light_channels,
+    light_field,
 )
+from surfacenet_cli.multiscale import area_resize
 
 
 def flash_photo(height: int, width: int, cx: float, cy: float, h: float, *, gain: float = 0.7,
@@ -76,6 +78,36 @@ def test_light_channels_without_flash_are_zero():
     ch = light_channels(4, 7, None, dtype=np.float64)
     assert ch.shape == (4, 7, 3) and ch.dtype == np.float64
     assert not ch.any()
+
+
+def test_light_field_at_coarse_pixel_centres_is_the_area_average():
+    """A coarse pass's channels at its pixel centres (in photo pixels) are the area average of
+    the photo's channels, for non-integer ratios and through a cascade of two reductions, to a
+    hundredth of a coarse pixel (area averaging weighs a partly covered pixel at its centre, not
+    at the covered part's, which moves the average by a few thousandths of a pixel a level)."""
+    flash = FlashEstimate(x=61.3, y=-20.0, height=45.0, confidence=1.0)
+    height, width = 97, 130
+    full = light_channels(height, width, flash, dtype=np.float64).astype(np.float32)
+    half = area_resize(full, (49, 65))
+    quarter = area_resize(half, (24, 33))
+    for coarse in (half, quarter):
+        h, w = coarse.shape[:2]
+        rows = (np.arange(h) + 0.5) * (height / h)
+        cols = (np.arange(w) + 0.5) * (width / w)
+        got = light_field(flash, rows, cols).transpose(1, 2, 0)
+        np.testing.assert_allclose(got, coarse, rtol=0, atol=0.01 * (height / h) / flash.height)
+
+
+def test_light_field_is_light_channels_at_pixel_centres():
+    flash = FlashEstimate(x=3.0, y=9.5, height=12.0, confidence=0.5)
+    rows, cols = np.array([0.5, 4.5, 2.5]), np.array([6.5, 0.5])
+    field = light_field(flash, rows, cols, dtype=np.float64)
+    assert field.shape == (3, 3, 2)
+    full = light_channels(5, 7, flash, dtype=np.float64)
+    np.testing.assert_array_equal(field.transpose(1, 2, 0), full[np.ix_([0, 4, 2], [6, 0])])
+    assert not light_field(None, rows, cols).any()
+    with pytest.raises(ValueError, match="must be 1-D"):
+        light_field(flash, rows[:, None], cols)
 
 
 @pytest.mark.parametrize(

@@ -76,8 +76,8 @@ def test_every_tile_knows_where_the_flash_is(light_model, flips):
     maps, grid = estimate_maps(light_model, photo.copy(), tile=32, overlap=8, flips=flips, flash=flash)
     assert grid.count > 4
     np.testing.assert_allclose(maps["normal"], _expected_normals(height, width, flash), atol=2e-3)
-    # Multi-scale: the coarse passes get the channels area-averaged with the photo, which for
-    # channels linear in the position are the channels of the coarse grid (the same flash).
+    # Multi-scale: the coarse passes get the channels at their pixel centres in photo pixels
+    # (what area averaging the photo's channels would give), so the same flash.
     multi, _ = estimate_maps(light_model, photo.copy(), tile=32, overlap=8, flips=flips, flash=flash, scales=(1, 2))
     np.testing.assert_allclose(multi["normal"], _expected_normals(height, width, flash), atol=2e-3)
     # Light unknown: zeros in, flat normals out.

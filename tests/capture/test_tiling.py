@@ -192,3 +192,40 @@ def test_inference_shape_mismatch_is_reported():
     grid = plan_tiles(10, 10, tile=16, overlap=0)
     with pytest.raises(ValueError, match="expected"):
         tiled_inference(np.zeros((10, 10, 3), np.float32), grid, lambda b: b[:, :2], out_channels=4)
+
+
+@pytest.mark.parametrize("seamless", [False, True])
+def test_extra_channels_are_the_stacked_channels_of_each_tile(seamless):
+    """Channels computed per tile from the pixel indices (``extra``) reach ``infer`` exactly as
+    the same fields stacked with the photo would, padding (reflect or wrap) included."""
+    rng = np.random.default_rng(5)
+    height, width = 45, 70
+    image = rng.uniform(0, 1, (height, width, 3)).astype(np.float32)
+    fields = np.stack(np.meshgrid(np.arange(height) * 1.5, np.arange(width) * -0.25, indexing="ij"), -1)
+    stacked = np.concatenate([image, fields.astype(np.float32)], -1)
+    grid = plan_tiles(height, width, tile=32, overlap=8, seamless=seamless)
+    assert grid.rows.before > 0 and grid.count > 4
+
+    def recorder(seen):
+        def infer(batch):
+            seen.append(batch.copy())
+            return batch[:, :2] * 0
+        return infer
+
+    def extra(rows, cols):
+        return np.stack(np.meshgrid(rows * 1.5, cols * -0.25, indexing="ij")).astype(np.float32)
+
+    want, got = [], []
+    tiled_inference(stacked, grid, recorder(want), out_channels=2, batch=3)
+    tiled_inference(image, grid, recorder(got), out_channels=2, batch=3, extra=extra)
+    assert len(got) == len(want)
+    for a, b in zip(got, want, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_extra_channels_of_the_wrong_shape_are_refused():
+    grid = plan_tiles(20, 20, tile=16, overlap=4)
+    image = np.zeros((20, 20, 3), np.float32)
+    with pytest.raises(ValueError, match="extra channels have shape"):
+        tiled_inference(image, grid, lambda b: b[:, :1], out_channels=1,
+                        extra=lambda rows, cols: np.zeros((1, rows.size, cols.size + 1), np.float32))
