@@ -91,6 +91,10 @@ key                        meaning
                            lighting), ``snapshot_items`` (rows of the contact sheet), ``batch_size``
 ``checkpoint.every``       steps between ``last.pt`` rewrites
 ``checkpoint.keep_best``   also keep ``best.pt`` (lowest validation rendering RMSE)
+``checkpoint.weights_every`` steps between slim weight snapshots ``weights/step_N.pt`` (0 = none):
+                           the inference weights (the weight average) for averaging the tail
+                           of a run (``scripts/average_checkpoints.py``) or exporting any of them
+``checkpoint.weights_keep`` the newest snapshots kept (0 = all)
 ``log_every``              steps between ``metrics.jsonl`` lines
 =========================  ==================================================================
 """
@@ -178,7 +182,7 @@ DEFAULTS: dict[str, Any] = {
         "snapshot_items": 4,
         "batch_size": 4,
     },
-    "checkpoint": {"every": 250, "keep_best": True},
+    "checkpoint": {"every": 250, "keep_best": True, "weights_every": 0, "weights_keep": 0},
     "log_every": 10,
 }
 
@@ -255,7 +259,8 @@ PRESETS: dict[str, dict[str, Any]] = {
             "num_workers": 1,
         },
         "validation": {"every": 1000},
-        "checkpoint": {"every": 200},
+        # Weight snapshots (~12 MB each) for averaging the tail of the run before an export.
+        "checkpoint": {"every": 200, "weights_every": 2000, "weights_keep": 8},
     },
     # The same recipe on one CUDA GPU (rendering on the device, maps and crops made by 12 loader
     # processes): its checkpoints continue on the CPU with `surfacenet train --resume CKPT --device
@@ -415,6 +420,10 @@ def validate(config: Mapping[str, Any]) -> dict[str, Any]:
     if not all(isinstance(v, (int, float)) and 0 <= v <= 1 for v in shares) or sum(shares) > 1:
         raise InputError("config data.augment.swap_normals and flat_normals must be shares in [0, 1] "
                          f"with a sum <= 1; got {shares[0]!r} and {shares[1]!r}")
+    for key in ("weights_every", "weights_keep"):
+        value = config["checkpoint"].get(key, 0)
+        if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+            raise InputError(f"config checkpoint.{key} must be a non-negative integer; got {value!r}")
     bad = [x for x in config["validation"]["lightings"] if x not in _LIGHTINGS]
     if bad:
         raise InputError(f"config validation.lightings must be among {', '.join(_LIGHTINGS)}; got {bad}")

@@ -30,7 +30,7 @@ import torch
 from torch import nn
 
 from . import distributed as ddp
-from .checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from .checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state, slim_checkpoint
 from .networks.generator import with_light
 from .seeding import derive_seed
 from .step import GanStep, precision_ctx
@@ -207,6 +207,22 @@ class Trainer:
             return None
         return save_checkpoint(self.state_dict(), self.run_dir / name)
 
+    def save_weights(self) -> Path | None:
+        """Write the slim weight snapshot ``run_dir/weights/step_N.pt`` (rank 0 only) and drop
+        all but the newest ``checkpoint.weights_keep`` (0 = keep all), with any temp file a killed
+        run left there."""
+        if not self.dist.is_main:
+            return None
+        folder = self.run_dir / "weights"
+        path = save_checkpoint(slim_checkpoint(self.state_dict()), folder / f"step_{self.step:07d}.pt")
+        for stale in folder.glob(".step_*.tmp"):
+            stale.unlink(missing_ok=True)
+        keep = int(self.config["checkpoint"].get("weights_keep", 0))
+        if keep > 0:
+            for old in sorted(folder.glob("step_*.pt"))[:-keep]:
+                old.unlink(missing_ok=True)
+        return path
+
     # -------------------------------------------------------------------- the loop
 
     def run(self, *, stop_at: int | None = None, on_step: Callable[[StepReport], None] | None = None,
@@ -227,6 +243,7 @@ class Trainer:
             _truncate_log(self.run_dir / "metrics.jsonl", self.step)
         log_every = max(1, int(self.config["log_every"]))
         ckpt_every = int(self.config["checkpoint"]["every"])
+        weights_every = int(self.config["checkpoint"].get("weights_every", 0))
         val_every = int(self.config["validation"]["every"])
         batch_size = int(self.config["batch_size"])
         interrupted = False
@@ -257,6 +274,8 @@ class Trainer:
                 validation = None
                 if main and self.validation is not None and (self.step % val_every == 0 or self.step == total):
                     validation = self.validate()
+                if main and weights_every > 0 and self.step % weights_every == 0:
+                    self.save_weights()
                 checkpoint = None
                 if main and ckpt_every > 0 and self.step % ckpt_every == 0 and self.step != end:
                     last_path = self.save("last.pt")

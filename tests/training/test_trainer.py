@@ -802,6 +802,27 @@ def test_weight_average_is_checkpointed_resumed_and_exported(tmp_path):
         tc.load_config(preset_name="tiny-test", overrides=["ema_decay=1"])
 
 
+def test_weight_snapshots_keep_the_newest_averages_of_their_steps(tmp_path):
+    """``checkpoint.weights_every`` writes slim snapshots of the weight average at its steps, keeps
+    the newest ``weights_keep`` and clears a killed run's temp file; a snapshot taken at the last
+    step holds the same inference weights as ``last.pt``."""
+    cfg = tiny(steps=6, ema_decay=0.9, checkpoint={"every": 100, "weights_every": 2, "weights_keep": 2})
+    folder = tmp_path / "run" / "weights"
+    folder.mkdir(parents=True)
+    (folder / ".step_0000002.pt.abc.tmp").write_bytes(b"left by a kill")
+    Trainer(cfg, tmp_path / "run").run()
+    assert sorted(p.name for p in folder.iterdir()) == ["step_0000004.pt", "step_0000006.pt"]
+    last = load_checkpoint(tmp_path / "run" / "last.pt")
+    snap = load_checkpoint(folder / "step_0000006.pt")
+    assert snap["step"] == 6 and snap["optimizers"] is None and snap["generator_ema"] is None
+    assert all(torch.equal(snap["generator"][k], v) for k, v in last["generator_ema"].items())
+    four = load_checkpoint(folder / "step_0000004.pt")
+    assert four["step"] == 4
+    assert any(not torch.equal(four["generator"][k], v) for k, v in snap["generator"].items())
+    with pytest.raises(InputError, match="checkpoint.weights_keep must be a non-negative integer"):
+        tc.load_config(preset_name="tiny-test", overrides=["checkpoint.weights_keep=-1"])
+
+
 # ------------------------------------------------------------------------------ step profiling
 
 
