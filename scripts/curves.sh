@@ -39,7 +39,10 @@ for name in "$@"; do
   out=runs/curves/$name
   args=$(candidate_args "$name") || exit 2
   if [ -f "$out/last.pt" ]; then
-    cmd=("$BIN/surfacenet" train --resume "$out/last.pt" -q)
+    # RESUME_ARGS (e.g. "--set checkpoint.weights_every=2000") changes a resumed run's config;
+    # the change stays in its checkpoints.
+    # shellcheck disable=SC2206
+    cmd=("$BIN/surfacenet" train --resume "$out/last.pt" -q ${RESUME_ARGS:-})
   else
     # shellcheck disable=SC2206
     cmd=("$BIN/surfacenet" train "${common[@]}" -o "$out" $args)
