@@ -50,8 +50,10 @@ key                        meaning
                            validation, ``best.pt`` and exports use the average
 ``ema_bn_batches``         the average's BatchNorm statistics are re-estimated for its own
                            weights on the generator inputs of the last this many steps before
-                           every validation and checkpoint (0 = copy the trained network's,
-                           which belong to other weights and to the last ~10 batches only)
+                           every validation, weight snapshot and final checkpoint (periodic
+                           checkpoints keep the last validation's when validation is on; 0 =
+                           copy the trained network's, which belong to other weights and to
+                           the last ~10 batches only)
 ``schedule.*``             ``type`` constant|cosine|step, ``warmup_steps`` (linear from 0),
                            ``min_lr_ratio`` (cosine floor), ``milestones``/``gamma`` (step)
 ``data.root``              folder that relative source paths are resolved against
@@ -236,6 +238,9 @@ PRESETS: dict[str, dict[str, Any]] = {
         "optimizer": {"lr": 2e-4},
         # Cheap next to a step; a continued 0.2.1 run only looked right as a mean of checkpoints.
         "ema_decay": 0.999,
+        # Its BatchNorm statistics from 128 batches: from 32, the same weights' validation swung by
+        # as much as between validations (flash specular 0.060-0.076, docs/training-log.md).
+        "ema_bn_batches": 128,
         "schedule": {"type": "cosine", "warmup_steps": 200, "min_lr_ratio": 0.05},
         # The shipped model's recipe (models/surfacenet-compact.md): alpha 0.2 let the discriminator
         # win within a few hundred steps; normals weigh 4 and a rendering loss is added, because

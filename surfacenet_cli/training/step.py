@@ -507,12 +507,16 @@ class GanStep:
 
     # -------------------------------------------------------------------- checkpoints
 
-    def state_dict(self) -> dict[str, Any]:
+    def state_dict(self, *, refresh_statistics: bool = True) -> dict[str, Any]:
         """The networks', optimisers', weight average's and schedule's part of a checkpoint
-        (:mod:`surfacenet_cli.training.checkpoint`; the loop adds step, RNG, config, metrics)."""
+        (:mod:`surfacenet_cli.training.checkpoint`; the loop adds step, RNG, config, metrics).
+
+        ``refresh_statistics=False`` stores the weight average with the BatchNorm statistics of
+        its last refresh (:meth:`refresh_ema_statistics`) instead of refreshing them first."""
         g = ddp.unwrap(self.generator)
         d = ddp.unwrap(self.discriminator) if self.discriminator is not None else None
-        self.refresh_ema_statistics()
+        if refresh_statistics:
+            self.refresh_ema_statistics()
         return {
             "generator": g.state_dict(),
             "generator_ema": None if self.ema is None else self.ema.state_dict(),

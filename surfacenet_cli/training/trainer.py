@@ -188,10 +188,11 @@ class Trainer:
 
     # -------------------------------------------------------------------- checkpoints
 
-    def state_dict(self) -> dict[str, Any]:
-        """The checkpoint dict (see :mod:`surfacenet_cli.training.checkpoint`)."""
+    def state_dict(self, *, refresh_statistics: bool = True) -> dict[str, Any]:
+        """The checkpoint dict (see :mod:`surfacenet_cli.training.checkpoint`;
+        ``refresh_statistics``: :meth:`GanStep.state_dict`)."""
         return {
-            **self.gan.state_dict(),
+            **self.gan.state_dict(refresh_statistics=refresh_statistics),
             "step": self.step,
             "rng": rng_state({"seed": self.seed, "rank_seeds": "derive_seed(seed, step, rank, stream)"}),
             "config": self.config,
@@ -201,11 +202,11 @@ class Trainer:
             "wall_seconds": self.wall_seconds,
         }
 
-    def save(self, name: str = "last.pt") -> Path | None:
+    def save(self, name: str = "last.pt", *, refresh_statistics: bool = True) -> Path | None:
         """Write ``run_dir/name`` atomically (rank 0 only; other ranks return ``None``)."""
         if not self.dist.is_main:
             return None
-        return save_checkpoint(self.state_dict(), self.run_dir / name)
+        return save_checkpoint(self.state_dict(refresh_statistics=refresh_statistics), self.run_dir / name)
 
     def save_weights(self) -> Path | None:
         """Write the slim weight snapshot ``run_dir/weights/step_N.pt`` (rank 0 only) and drop
@@ -278,7 +279,11 @@ class Trainer:
                     self.save_weights()
                 checkpoint = None
                 if main and ckpt_every > 0 and self.step % ckpt_every == 0 and self.step != end:
-                    last_path = self.save("last.pt")
+                    # With validation on, a periodic checkpoint keeps the weight average's
+                    # statistics of the last validation (at most validation.every steps old):
+                    # re-estimating them over ema_bn_batches inputs every checkpoint costs more
+                    # than the steps between checkpoints can spare. The final save refreshes.
+                    last_path = self.save("last.pt", refresh_statistics=val_every <= 0 or self.validation is None)
                     checkpoint = str(last_path)
                 if main and (self.step % log_every == 0 or validation is not None or self.step == end):
                     record = {"step": self.step, "lr": lr, "seconds": round(seconds, 4),

@@ -772,6 +772,31 @@ def test_weight_average_statistics_are_its_own_on_the_last_inputs(tmp_path):
         tc.load_config(preset_name="tiny-test", overrides=["ema_bn_batches=-1"])
 
 
+@pytest.mark.parametrize("validate", [True, False])
+def test_periodic_checkpoints_keep_the_last_validations_statistics(tmp_path, validate):
+    """With validation on, a periodic checkpoint stores the weight average with the statistics of
+    the last validation (not re-estimated); without it, and at the final save, they are refreshed."""
+    val = {"every": 4 if validate else 0, "datasets": ["des19", "pbr"], "size": 64, "snapshot_items": 0}
+    cfg = with_data(tmp_path / "data", steps=6, ema_decay=0.6, ema_bn_batches=2, checkpoint={"every": 2},
+                    validation=val)
+    trainer = Trainer(cfg, tmp_path / "run")
+    seen = {}
+
+    def on_step(report):
+        if report.checkpoint:
+            stored = load_checkpoint(report.checkpoint)["generator_ema"]
+            live = trainer.gan.ema.state_dict()
+            assert all(torch.equal(stored[k], v) for k, v in live.items())
+            seen[report.step] = trainer.gan._ema_bn_stale
+
+    trainer.run(on_step=on_step)
+    # Step 2: before any validation the statistics stay stale; step 4: the validation refreshed them.
+    assert seen == ({2: True, 4: False} if validate else {2: False, 4: False})
+    final = load_checkpoint(tmp_path / "run" / "last.pt")["generator_ema"]
+    assert not trainer.gan._ema_bn_stale
+    assert all(torch.equal(final[k], v) for k, v in trainer.gan.ema.state_dict().items())
+
+
 def test_weight_average_is_checkpointed_resumed_and_exported(tmp_path):
     from surfacenet_cli.training.checkpoint import averaged_checkpoint, inference_weights
     from surfacenet_cli.training.export import generator_from_checkpoint
