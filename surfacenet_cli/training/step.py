@@ -266,14 +266,12 @@ class GanStep:
         start = int(self.loss["adversarial_start"])
         return self.adversarial and step >= start and (step - start) % self.adversarial_every == 0
 
-    def forward(self, batch: Batch, *, step: int, adversarial: bool | None = None) -> dict[str, torch.Tensor | None]:
-        """Generator outputs for one batch: ``pred`` (synthetic inputs), ``pred_real`` (real photos,
-        or None), and the generator inputs ``x_syn`` / ``x_real`` in [-1, 1].
-
-        The real photos go through the generator only when the adversarial term is active
-        (``adversarial`` defaults to :meth:`adversarial_active` at ``step``). One pass over both
-        streams, so that DDP reduces the gradients once per step.
-        """
+    def generator_inputs(self, batch: Batch, *, step: int,
+                         adversarial: bool | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """The generator's input for one batch, as :meth:`forward` builds it: ``(inputs, x_syn,
+        x_real)``, the synthetic photos and (when the adversarial term is active at ``step``) the
+        real ones in [-1, 1], concatenated and given their light channels, in the step's memory
+        format."""
         if adversarial is None:
             adversarial = self.adversarial_active(step)
         b = batch.svbrdf.shape[0]
@@ -287,7 +285,27 @@ class GanStep:
             if x_real is not None:
                 light = torch.cat([light, light.new_zeros((x_real.shape[0], *light.shape[1:]))])
             inputs = with_light(inputs, light, self.light_channels)
-        inputs = inputs.contiguous(memory_format=self.memory_format)
+        return inputs.contiguous(memory_format=self.memory_format), x_syn, x_real
+
+    def remember_inputs(self, batch: Batch, *, step: int) -> None:
+        """Keep step ``step``'s generator input for the weight average's BatchNorm statistics, as a
+        training step does (for re-estimating them on chosen batches; nothing is trained)."""
+        if self.ema is None or self.ema_bn_batches <= 0:
+            raise ValueError("remember_inputs needs a weight average (ema_decay > 0) and ema_bn_batches > 0")
+        inputs, _, _ = self.generator_inputs(batch, step=step)
+        self.recent_inputs.append(inputs.detach().to(torch.bfloat16))
+        self._ema_bn_stale = True
+
+    def forward(self, batch: Batch, *, step: int, adversarial: bool | None = None) -> dict[str, torch.Tensor | None]:
+        """Generator outputs for one batch: ``pred`` (synthetic inputs), ``pred_real`` (real photos,
+        or None), and the generator inputs ``x_syn`` / ``x_real`` in [-1, 1].
+
+        The real photos go through the generator only when the adversarial term is active
+        (``adversarial`` defaults to :meth:`adversarial_active` at ``step``). One pass over both
+        streams, so that DDP reduces the gradients once per step.
+        """
+        b = batch.svbrdf.shape[0]
+        inputs, x_syn, x_real = self.generator_inputs(batch, step=step, adversarial=adversarial)
         with precision_ctx(self.device, self.precision):
             out = self.generator(inputs).float()
         if self.ema is not None and self.ema_bn_batches > 0 and self.generator.training:

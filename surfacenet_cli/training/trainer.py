@@ -37,7 +37,7 @@ from .step import GanStep, precision_ctx
 from .stream import Batch, DataStream, load_split
 from .validation import build_validation_set, evaluate_generator, snapshot_indices, write_contact_sheet
 
-__all__ = ["StepReport", "TrainResult", "Trainer", "train"]
+__all__ = ["StepReport", "TrainResult", "Trainer", "train", "with_refreshed_statistics"]
 
 
 @dataclass(frozen=True)
@@ -382,3 +382,48 @@ def train(config: Mapping[str, Any], run_dir: str | Path, *, resume: str | Path 
         return trainer.run(stop_at=stop_at, on_step=on_step)
     finally:
         trainer.close()
+
+
+def with_refreshed_statistics(checkpoint: str | Path, *, batches: int) -> dict[str, Any]:
+    """A slim copy of ``checkpoint`` whose inference weights have BatchNorm statistics
+    re-estimated on the generator inputs of its run's ``batches`` steps before its step.
+
+    For a mean of weight snapshots (:func:`~.checkpoint.averaged_checkpoint`, whose statistics are
+    the mean of the snapshots' own, not those of the mean weights): the run's config rebuilds its
+    data stream, a function of the step, so the inputs are the ones the run trained on last, built
+    as a step builds them (light channels, real photos on adversarial steps), and the statistics
+    are computed as :meth:`GanStep.refresh_ema_statistics` does. The weights are unchanged.
+
+    Raises:
+        ModelError: an unreadable checkpoint. ValueError: ``batches`` < 1.
+    """
+    import tempfile
+
+    from .config import DEFAULTS, merge, validate
+
+    if batches < 1:
+        raise ValueError(f"batches must be >= 1, got {batches}")
+    state = load_checkpoint(checkpoint)
+    config = validate(merge(DEFAULTS, state["config"]))
+    config["validation"] = {**config["validation"], "every": 0}
+    config["data"] = {**config["data"], "num_workers": 0}
+    config["ema_bn_batches"] = int(batches)
+    # The weights to keep become the average's starting point (a slim checkpoint has none).
+    config["ema_decay"] = float(config["ema_decay"]) or 0.5
+    source = slim_checkpoint(state)
+    with tempfile.TemporaryDirectory(prefix="surfacenet-stats-") as tmp:
+        slim_path = save_checkpoint(source, Path(tmp) / "source.pt")
+        trainer = Trainer(config, Path(tmp) / "run", resume=slim_path)
+        try:
+            step = int(state["step"])
+            batch_size = int(config["batch_size"])
+            for s in range(max(0, step - batches), step):
+                trainer.gan.remember_inputs(trainer.data.batch(s, batch_size, trainer.real_batch), step=s)
+            out = slim_checkpoint(trainer.state_dict())
+        finally:
+            trainer.close()
+    for key in ("averaged_steps", "config", "metrics", "best", "wall_seconds"):
+        if key in state:
+            out[key] = state[key]
+    out["statistics_steps"] = [max(0, int(state["step"]) - batches), int(state["step"])]
+    return out

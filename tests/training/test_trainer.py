@@ -797,6 +797,48 @@ def test_periodic_checkpoints_keep_the_last_validations_statistics(tmp_path, val
     assert all(torch.equal(final[k], v) for k, v in trainer.gan.ema.state_dict().items())
 
 
+def test_refreshed_statistics_are_the_mean_weights_own_on_the_runs_last_inputs(tmp_path):
+    """``with_refreshed_statistics`` keeps a mean of snapshots' weights and gives it the BatchNorm
+    statistics of those weights on the run's last steps' inputs (a float64 reference)."""
+    from surfacenet_cli.training.checkpoint import averaged_checkpoint
+    from surfacenet_cli.training.networks import build_generator
+    from surfacenet_cli.training.trainer import with_refreshed_statistics
+
+    cfg = tiny(steps=6, ema_decay=0.6, ema_bn_batches=2, checkpoint={"every": 100, "weights_every": 3})
+    trainer = Trainer(cfg, tmp_path / "run")
+    trainer.run()
+    snaps = [load_checkpoint(p) for p in sorted((tmp_path / "run" / "weights").glob("step_*.pt"))]
+    assert [s["step"] for s in snaps] == [3, 6]
+    mean = averaged_checkpoint(snaps)
+    out = with_refreshed_statistics(save_checkpoint(mean, tmp_path / "mean.pt"), batches=3)
+    assert out["statistics_steps"] == [3, 6] and out["averaged_steps"] == [3, 6] and out["step"] == 6
+    stats = [k for k in mean["generator"] if "running" in k]
+    assert stats and all(torch.equal(out["generator"][k], v) for k, v in mean["generator"].items()
+                         if "running" not in k and "tracked" not in k)
+    ref = build_generator(mean["generator_config"])
+    ref.load_state_dict(mean["generator"])
+    ref = ref.double().train()
+    seen: dict[str, list[tuple[torch.Tensor, torch.Tensor]]] = {}
+    for name, m in ref.named_modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.register_forward_hook(lambda mod, args, o, name=name: seen.setdefault(name, []).append(
+                (args[0].mean((0, 2, 3)), args[0].var((0, 2, 3), unbiased=True))))
+    with torch.no_grad():
+        for step in (3, 4, 5):
+            batch = trainer.data.batch(step, int(cfg["batch_size"]), trainer.real_batch)
+            assert batch.real is None  # tiny-test has no real-photo stream
+            ref((batch.image * 2 - 1).to(torch.bfloat16).double())
+    assert len(seen) == len(stats) // 2
+    for name, values in seen.items():
+        torch.testing.assert_close(out["generator"][f"{name}.running_mean"].double(),
+                                   torch.stack([m for m, _ in values]).mean(0), atol=1e-4, rtol=1e-4)
+        torch.testing.assert_close(out["generator"][f"{name}.running_var"].double(),
+                                   torch.stack([v for _, v in values]).mean(0), atol=1e-4, rtol=1e-3)
+    assert any(not torch.allclose(out["generator"][k], mean["generator"][k]) for k in stats)
+    with pytest.raises(ValueError, match="batches must be >= 1"):
+        with_refreshed_statistics(tmp_path / "mean.pt", batches=0)
+
+
 def test_weight_average_is_checkpointed_resumed_and_exported(tmp_path):
     from surfacenet_cli.training.checkpoint import averaged_checkpoint, inference_weights
     from surfacenet_cli.training.export import generator_from_checkpoint
