@@ -743,13 +743,11 @@ def estimate_maps(
     height, width = image.shape[:2]
     grids = pass_grids(generator, height, width, maps=maps, scales=scales, tile=tile, overlap=overlap,
                        seamless=seamless)
-    flash_known: FlashEstimate | None = None
     if generator.contract.input.light_channels:
         if isinstance(flash, str):
             if flash != "auto":
                 raise InputError(f"flash must be 'auto', None or a FlashEstimate, got {flash!r}")
             flash = estimate_flash(image)
-        flash_known = flash
     # The coarse photos come from the linear photo, before it is preprocessed in place: each one
     # area-averages the previous (what a camera of lower resolution would have integrated).
     photos: list[np.ndarray] = []
@@ -769,7 +767,7 @@ def estimate_maps(
         if not generator.contract.input.light_channels:
             return None
         sy, sx = height / grid.height, width / grid.width
-        return lambda rows, cols: light_field(flash_known, (rows + 0.5) * sy, (cols + 0.5) * sx)
+        return lambda rows, cols: light_field(flash, (rows + 0.5) * sy, (cols + 0.5) * sx)
 
     out = _run_pass(generator, image, grids[0], maps, batch=batch, flips=flips, on_tile=progress(0),
                     light=light(grids[0]))
