@@ -30,7 +30,11 @@ candidate_args() {
     # Light-offset input channels, branched from the long run's weights ($BRANCH: its last.pt, the
     # weight average with its own BatchNorm statistics): the same function at step 0.
     light-branch) echo "--init-from ${BRANCH:-runs/curves/default-init/last.pt} --set generator.light_channels=3" ;;
-    *) echo "unknown candidate $1 (default-init, default-scratch, skips-init, lowlr-init, skips-scratch, light-branch)" >&2
+    # A fork of the long run (its optimizer, schedule and step; the same data stream) with every
+    # flash photo in the paper's setting, the flash over the crop: does the tile-faithful
+    # placement cost the centred-flash validation? (docs/training-log.md, session 10)
+    centred-branch) echo "--fork ${FORK:-runs/curves/light-branch/last.pt} --set data.scenes.placement.centre_probability=1.0" ;;
+    *) echo "unknown candidate $1 (default-init, default-scratch, skips-init, lowlr-init, skips-scratch, light-branch, centred-branch)" >&2
        return 1 ;;
   esac
 }
@@ -43,6 +47,11 @@ for name in "$@"; do
     # the change stays in its checkpoints.
     # shellcheck disable=SC2206
     cmd=("$BIN/surfacenet" train --resume "$out/last.pt" -q ${RESUME_ARGS:-})
+  elif [[ $args == --fork* ]]; then
+    # A fork continues another run's checkpoint, config and all, into its own folder.
+    read -r _ from rest <<< "$args"
+    # shellcheck disable=SC2206
+    cmd=("$BIN/surfacenet" train --resume "$from" -o "$out" -q $rest)
   else
     # shellcheck disable=SC2206
     cmd=("$BIN/surfacenet" train "${common[@]}" -o "$out" $args)

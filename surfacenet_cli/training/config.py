@@ -125,7 +125,7 @@ __all__ = [
 ]
 
 #: Dicts passed on to other modules as keyword arguments: any key may be added (they check them).
-_FREE_KEYS = {"generator", "discriminator", "data.scenes"}
+_FREE_KEYS = {"generator", "discriminator", "data.scenes", "data.scenes.placement"}
 
 DEFAULTS: dict[str, Any] = {
     "name": "surfacenet",
@@ -306,7 +306,8 @@ def merge(base: Mapping[str, Any], update: Mapping[str, Any], _prefix: str = "")
     """Deep-merge ``update`` into a copy of ``base``; dicts merge, everything else replaces.
 
     Raises :class:`InputError` for a key of ``update`` that ``base`` does not have (naming the valid
-    keys), except under the free-form dicts (generator, discriminator, data.scenes), which take any.
+    keys), except under the free-form dicts (generator, discriminator, data.scenes and its
+    placement), which take any.
     """
     out = copy.deepcopy(dict(base))
     for key, value in update.items():

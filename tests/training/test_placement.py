@@ -287,6 +287,20 @@ def test_the_trainer_passes_placement_from_data_scenes():
         _render_inputs(maps, torch.Generator().manual_seed(9), {"placement": {"k_max": 8}})
 
 
+def test_one_placement_field_is_set_over_the_presets_empty_placement():
+    from surfacenet_cli.training import config as tc
+
+    base = tc.load_config(None, preset_name="compact-cpu")
+    assert base["data"]["scenes"]["placement"] == {}
+    config = tc.validate(tc.apply_overrides(base, ["data.scenes.placement.centre_probability=1.0"]))
+    assert config["data"]["scenes"]["placement"] == {"centre_probability": 1.0}
+    assert R.TilePlacement.coerce(config["data"]["scenes"]["placement"]) == R.TilePlacement(centre_probability=1.0)
+    # The free-form dict takes any key; the placement itself names the bad one.
+    typo = tc.apply_overrides(base, ["data.scenes.placement.centre=1.0"])
+    with pytest.raises(InputError, match="unknown placement key.*'centre'"):
+        R.TilePlacement.coerce(typo["data"]["scenes"]["placement"])
+
+
 def test_highlight_gain_is_to_photos_and_its_sample_rank_is_interpolated():
     radiance = R.render(random_svbrdf(3, 24, seed=2), R.flash_scene(3))
     budget = torch.tensor([1e-3, 2e-2, 0.1])
