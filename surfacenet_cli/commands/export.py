@@ -20,17 +20,18 @@ __all__ = ["export"]
 @click.option("--opset", type=click.IntRange(min=17), default=17, show_default=True, help="ONNX opset.")
 @click.option("--exporter", type=click.Choice(["legacy", "dynamo"]), default="legacy", show_default=True,
               help="torch.onnx exporter (dynamo needs --opset 18 or more).")
-@click.option("--tile-size", type=click.IntRange(min=8), default=256, show_default=True,
-              help="Tile size advised to capture (multiple of 8).")
-@click.option("--tile-overlap", type=click.IntRange(min=0), default=64, show_default=True,
-              help="Tile overlap advised to capture.")
+@click.option("--tile-size", type=click.IntRange(min=8), default=None,
+              help="Tile size advised to capture (multiple of 8) [default: the largest crop side the "
+                   "checkpoint has trained at].")
+@click.option("--tile-overlap", type=click.IntRange(min=0), default=None,
+              help="Tile overlap advised to capture [default: 64, or a quarter of a tile of 128 or less].")
 @click.option("--calibration", type=click.Choice(["procedural", "random"]), default="procedural", show_default=True,
               help="int8 calibration inputs: rendered procedural materials, or noise.")
 @click.option("--calibration-count", type=click.IntRange(min=1), default=8, show_default=True)
 @click.option("--threads", type=click.IntRange(min=0), default=0, help="CPU threads (0: all).")
 @click.option("-q", "--quiet", is_flag=True, help="No progress messages.")
 def export(checkpoint: Path, output: Path, quantize: str | None, name: str | None, model_version: str | None,
-           opset: int, exporter: str, tile_size: int, tile_overlap: int, calibration: str,
+           opset: int, exporter: str, tile_size: int | None, tile_overlap: int | None, calibration: str,
            calibration_count: int, threads: int, quiet: bool) -> None:
     """Export CHECKPOINT's generator to an ONNX file that `surfacenet capture` runs.
 
@@ -43,9 +44,9 @@ def export(checkpoint: Path, output: Path, quantize: str | None, name: str | Non
 
     if exporter == "dynamo" and opset < 18:
         raise click.BadParameter("the dynamo exporter writes opset 18 or later", param_hint="--opset")
-    if tile_size % 8:
+    if tile_size is not None and tile_size % 8:
         raise click.BadParameter(f"{tile_size} is not a multiple of 8", param_hint="--tile-size")
-    if tile_overlap * 2 >= tile_size:
+    if tile_size is not None and tile_overlap is not None and tile_overlap * 2 >= tile_size:
         raise click.BadParameter("must be less than half the tile size", param_hint="--tile-overlap")
 
     import torch
@@ -70,7 +71,8 @@ def export(checkpoint: Path, output: Path, quantize: str | None, name: str | Non
         sys.exit(1)
     parity = ", ".join(f"{k} {v:.1e}" for k, v in report.parity.items())
     line = (f"{report.path}: {report.contract.name} {report.contract.version}, {report.parameters / 1e6:.2f} M params, "
-            f"{report.gflops:.1f} GFLOPs/256², opset {report.opset}, {report.size_bytes / 2**20:.1f} MiB; "
+            f"{report.gflops:.1f} GFLOPs/256², opset {report.opset}, {report.size_bytes / 2**20:.1f} MiB, "
+            f"tiles {report.contract.tile_size}/{report.contract.tile_overlap}; "
             f"fp32 parity max|diff| {parity}")
     if report.quantized:
         q = ", ".join(f"{k} {v['max_abs_diff']:.1e}" for k, v in report.quantized.items())

@@ -33,7 +33,7 @@ import torch
 from .. import __version__
 from ..contract import METADATA_KEY, ModelContract, default_contract
 from ..conventions import MAPS
-from ..errors import ModelError
+from ..errors import InputError, ModelError
 from ..light import LIGHT_ENCODING
 from .checkpoint import inference_weights
 from .networks import SurfaceNetGenerator, build_generator, count_flops, count_parameters
@@ -47,6 +47,8 @@ __all__ = [
     "generator_from_checkpoint",
     "model_contract",
     "export_onnx",
+    "trained_tile",
+    "default_overlap",
 ]
 
 EXPORTERS = ("legacy", "dynamo")
@@ -55,6 +57,38 @@ CALIBRATIONS = ("procedural", "random")
 #: (batch, height, width) of the parity check: one square with batch 2, one non-square.
 VERIFY_SHAPES: tuple[tuple[int, int, int], ...] = ((2, 256, 256), (1, 192, 320))
 TOLERANCE = 1e-4
+
+
+def default_overlap(tile_size: int) -> int:
+    """Tile overlap advised with ``tile_size``: 64 px where that is under half the tile, else a
+    quarter of the tile (128-px tiles: 32)."""
+    return 64 if 2 * 64 < tile_size else tile_size // 4
+
+
+def trained_tile(checkpoint: Mapping[str, Any]) -> tuple[int, int]:
+    """``(tile_size, tile_overlap)`` to advise for a checkpoint: the largest crop side its run has
+    trained at by its step, and :func:`default_overlap`.
+
+    With a crop curriculum (``config.crop_schedule``) that is the largest side of the phases the
+    run's steps so far have entered; without one, ``config.crop_size``; 256 when the config names
+    neither. Why: the generator reads tiles larger than its crops worse. A run that had trained at
+    96/128-px crops only lost 0.015 in flash diffuse and 0.045 in natural-light diffuse RMSE at
+    256-px tiles against 128-px ones, and the overlap was not the reason (docs/training-log.md,
+    session 10).
+    """
+    from .curriculum import parse_crop_schedule
+
+    config = checkpoint.get("config") or {}
+    crop = int(config.get("crop_size", 256))
+    phases = parse_crop_schedule(config.get("crop_schedule"), crop)
+    side = crop
+    if phases:
+        # The last step done is step - 1; a phase is entered once a step's fraction reaches the
+        # previous phase's end (curriculum.crop_at's rule).
+        done = (int(checkpoint.get("step") or 0) - 1) / max(1, int(config.get("steps", 1)))
+        reached = [p for i, p in enumerate(phases) if i == 0 or done >= phases[i - 1].until]
+        side = max(max(p.sizes) for p in reached)
+    return side, default_overlap(side)
 
 
 @dataclass(frozen=True)
@@ -313,8 +347,8 @@ def export_onnx(
     calibration: str = "procedural",
     calibration_count: int = 8,
     calibration_size: int = 256,
-    tile_size: int = 256,
-    tile_overlap: int = 64,
+    tile_size: int | None = None,
+    tile_overlap: int | None = None,
     verify_shapes: Sequence[tuple[int, int, int]] = VERIFY_SHAPES,
     tolerance: float = TOLERANCE,
     threads: int | None = None,
@@ -332,7 +366,8 @@ def export_onnx(
         quantize: None or ``"int8"``.
         calibration, calibration_count, calibration_size: int8 calibration inputs (``procedural``
             renders or ``random`` noise), how many, and their side.
-        tile_size, tile_overlap: tiling advice written into the contract.
+        tile_size, tile_overlap: tiling advice written into the contract (None: the checkpoint's
+            :func:`trained_tile`; an overlap left None with a given size: :func:`default_overlap`).
         verify_shapes: ``(batch, height, width)`` inputs of the parity check (multiples of 8).
         tolerance: largest accepted max-abs difference between onnxruntime and PyTorch.
         progress: called with a short stage description before each stage.
@@ -361,6 +396,13 @@ def export_onnx(
         say("loading checkpoint")
         ckpt, source = load_checkpoint(checkpoint), str(checkpoint)
     gen = generator_from_checkpoint(ckpt, source)
+    if tile_size is None:
+        tile_size = trained_tile(ckpt)[0]
+    if tile_overlap is None:
+        tile_overlap = default_overlap(tile_size)
+    if tile_size % 8 or not 0 <= 2 * tile_overlap < tile_size:
+        raise InputError(f"tile advice {tile_size}/{tile_overlap}: the side must be a multiple of 8 and the overlap "
+                         "under half of it")
     if output.is_dir():
         raise ModelError(f"{output}: is a folder; give the .onnx file to write")
     try:

@@ -15,8 +15,8 @@ from click.testing import CliRunner  # noqa: E402
 
 from surfacenet_cli.cli import main  # noqa: E402
 from surfacenet_cli.contract import METADATA_KEY, parse_contract  # noqa: E402
-from surfacenet_cli.errors import ModelError  # noqa: E402
-from surfacenet_cli.training.export import export_onnx  # noqa: E402
+from surfacenet_cli.errors import InputError, ModelError  # noqa: E402
+from surfacenet_cli.training.export import default_overlap, export_onnx, trained_tile  # noqa: E402
 from surfacenet_cli.training.networks import build_generator, count_parameters  # noqa: E402
 
 TINY = {"name": "compact", "layers": [1, 1, 1, 1], "widths": [8, 8, 16, 16], "stem": 8, "aspp_channels": 16,
@@ -178,6 +178,39 @@ def test_cli_export_and_errors(checkpoint, tmp_path):
     assert len(lines) == 1 and "junk.pt" in lines[0] and "Traceback" not in result.output
     result = runner.invoke(main, ["export", str(checkpoint[0]), "-o", str(tmp_path / "x.onnx"), "--tile-size", "100"])
     assert result.exit_code == 2 and "multiple of 8" in result.output
+
+
+SCHEDULE = [{"until": 0.7, "sizes": [96, 128]}, {"until": 0.95, "sizes": [128, 192]},
+            {"until": 1.0, "sizes": [192, 256]}]
+
+
+def test_the_advised_tile_is_the_largest_crop_trained_at():
+    def ckpt(step, **config):
+        return {"step": step, "config": config}
+
+    run = {"crop_size": 256, "steps": 100, "crop_schedule": SCHEDULE}
+    # Steps 0..69 are in the first phase (t < 0.7); step index 70 is the first of the second.
+    assert trained_tile(ckpt(1, **run)) == (128, 32)
+    assert trained_tile(ckpt(70, **run)) == (128, 32)
+    assert trained_tile(ckpt(71, **run)) == (192, 64)
+    assert trained_tile(ckpt(95, **run)) == (192, 64)
+    assert trained_tile(ckpt(96, **run)) == (256, 64)
+    assert trained_tile(ckpt(100, **run)) == (256, 64)
+    assert trained_tile(ckpt(10, crop_size=192)) == (192, 64)  # no curriculum: the crop
+    assert trained_tile({"step": 3}) == (256, 64)  # a config that says neither
+    assert [default_overlap(s) for s in (64, 96, 128, 136, 256)] == [16, 24, 32, 64, 64]
+
+
+def test_export_advises_the_trained_tile_unless_told(checkpoint, tmp_path):
+    ckpt = torch.load(checkpoint[0], weights_only=False)
+    ckpt["config"] = {**ckpt["config"], "crop_size": 256, "steps": 100, "crop_schedule": SCHEDULE}  # step 42
+    report = export_onnx(ckpt, tmp_path / "a.onnx", verify_shapes=SHAPES[:1], threads=1)
+    assert (report.contract.tile_size, report.contract.tile_overlap) == (128, 32)
+    report = export_onnx(ckpt, tmp_path / "b.onnx", verify_shapes=SHAPES[:1], threads=1, tile_size=192)
+    assert (report.contract.tile_size, report.contract.tile_overlap) == (192, 64)
+    with pytest.raises(InputError, match="overlap under half"):
+        export_onnx(ckpt, tmp_path / "c.onnx", verify_shapes=SHAPES[:1], threads=1, tile_overlap=64)
+    assert not (tmp_path / "c.onnx").exists()
 
 
 @pytest.mark.slow
