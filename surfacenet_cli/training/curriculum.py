@@ -26,7 +26,7 @@ from typing import Any
 
 from ..errors import InputError
 
-__all__ = ["CropPhase", "parse_crop_schedule", "crop_at", "expected_pixels"]
+__all__ = ["CropPhase", "parse_crop_schedule", "crop_at", "largest_crop", "expected_pixels"]
 
 #: Smallest crop side a phase may use: the patch discriminator's 6 convolutions need 64 px.
 MIN_CROP = 64
@@ -108,6 +108,15 @@ def crop_at(phases: Sequence[CropPhase], step: int, total_steps: int, *, seed: i
     g = step_generator(seed, step, 0, "crop")
     index = int(torch.multinomial(torch.tensor(phase.weights, dtype=torch.float64), 1, generator=g))
     return phase.sizes[index]
+
+
+def largest_crop(phases: Sequence[CropPhase], steps_done: int, total_steps: int, *, default: int) -> int:
+    """The largest crop side a run's first ``steps_done`` steps can have drawn: the largest side of
+    the phases entered so far (:func:`crop_at`'s phases); ``default`` without phases."""
+    if not phases:
+        return int(default)
+    current = phases.index(_phase(phases, max(0, steps_done - 1), total_steps))
+    return max(max(p.sizes) for p in phases[: current + 1])
 
 
 def expected_pixels(phases: Sequence[CropPhase], default: int) -> float:

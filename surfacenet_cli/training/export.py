@@ -76,18 +76,12 @@ def trained_tile(checkpoint: Mapping[str, Any]) -> tuple[int, int]:
     256-px tiles against 128-px ones, and the overlap was not the reason (docs/training-log.md,
     session 10).
     """
-    from .curriculum import parse_crop_schedule
+    from .curriculum import largest_crop, parse_crop_schedule
 
     config = checkpoint.get("config") or {}
     crop = int(config.get("crop_size", 256))
-    phases = parse_crop_schedule(config.get("crop_schedule"), crop)
-    side = crop
-    if phases:
-        # The last step done is step - 1; a phase is entered once a step's fraction reaches the
-        # previous phase's end (curriculum.crop_at's rule).
-        done = (int(checkpoint.get("step") or 0) - 1) / max(1, int(config.get("steps", 1)))
-        reached = [p for i, p in enumerate(phases) if i == 0 or done >= phases[i - 1].until]
-        side = max(max(p.sizes) for p in reached)
+    side = largest_crop(parse_crop_schedule(config.get("crop_schedule"), crop), int(checkpoint.get("step") or 0),
+                        int(config.get("steps", 1)), default=crop)
     return side, default_overlap(side)
 
 

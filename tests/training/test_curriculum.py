@@ -13,7 +13,7 @@ from click.testing import CliRunner
 from surfacenet_cli.errors import InputError
 from surfacenet_cli.training import config as tc
 from surfacenet_cli.training.checkpoint import load_checkpoint
-from surfacenet_cli.training.curriculum import crop_at, expected_pixels, parse_crop_schedule
+from surfacenet_cli.training.curriculum import crop_at, expected_pixels, largest_crop, parse_crop_schedule
 from surfacenet_cli.training.trainer import Trainer
 
 SCHEDULE = [
@@ -142,3 +142,13 @@ def test_gpu_preset_is_the_cpu_recipe_on_cuda_and_its_checkpoints_resume_on_the_
                                   "--set", "data.num_workers=0", "--stop-after", "2", "-q"])
     assert result.exit_code == 0, result.output
     assert load_checkpoint(out / "last.pt")["step"] == 4
+
+
+def test_largest_crop_bounds_every_side_drawn_so_far_and_is_reached():
+    phases = parse_crop_schedule([{"until": 0.5, "sizes": [64, 96]}, {"until": 1.0, "sizes": [128]}], 128)
+    drawn = [crop_at(phases, s, 20, seed=4, default=128) for s in range(20)]
+    for n in range(1, 21):
+        bound = largest_crop(phases, n, 20, default=128)
+        assert max(drawn[:n]) <= bound
+        assert bound == (96 if n <= 10 else 128)  # step 10 (t = 0.5) is the second phase's first
+    assert largest_crop((), 7, 20, default=160) == 160
