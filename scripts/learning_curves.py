@@ -24,7 +24,10 @@ PANELS = (("flash", "normal_corr", "normal correlation (flash)"),
 
 
 def read_curve(run: Path, group: str = "all") -> list[dict]:
-    """``[{"samples", "step", "seconds", "flash": {...}, "natural": {...}}, ...]`` of one run.
+    """``[{"samples", "step", "seconds", "tile", "flash": {...}, "natural": {...}}, ...]`` of one run.
+
+    ``tile``: how validation ran the generator, ``"whole"`` images or ``"SIDE/OVERLAP"`` tiles
+    (``validation.tile``); the plot draws each as a line of its own, as they measure different things.
 
     ``group``: whose metrics each lighting's dict holds: ``all`` items or one validation group
     (``des19``, ``pbr``); a lighting without that group is left out of the point.
@@ -48,7 +51,7 @@ def read_curve(run: Path, group: str = "all") -> list[dict]:
         validation = record.get("validation")
         if validation:
             points.append({"samples": (record["step"] - start) * batch, "step": record["step"],
-                           "seconds": seconds,
+                           "seconds": seconds, "tile": "/".join(map(str, validation.get("tile") or [])) or "whole",
                            **{light: validation[light][group] for light in ("flash", "natural")
                               if group in validation.get(light, {})}})
     return points
@@ -80,12 +83,14 @@ def main(argv: list[str] | None = None) -> int:
         except (OSError, json.JSONDecodeError, KeyError) as exc:
             print(f"error: {run}: cannot read its metrics ({exc})", file=sys.stderr)
             return 1
-    print("| run | samples | step | flash normal corr | flash rendering | natural normal corr | natural rendering |")
-    print("|---|---|---|---|---|---|---|")
+    print("| run | samples | step | flash normal corr | flash rendering | natural normal corr | natural rendering "
+          "| tile |")
+    print("|---|---|---|---|---|---|---|---|")
     for label, points in curves.items():
         for p in points:
             cells = [f"{p.get(light, {}).get(key, float('nan')):.4f}" for light, key, _ in PANELS]
-            print(f"| {label} | {p['samples']:,} | {p['step']} | {cells[0]} | {cells[1]} | {cells[2]} | {cells[3]} |")
+            print(f"| {label} | {p['samples']:,} | {p['step']} | {cells[0]} | {cells[1]} | {cells[2]} | {cells[3]} "
+                  f"| {p['tile']} |")
     if args.out is not None:
         import matplotlib
 
@@ -94,10 +99,14 @@ def main(argv: list[str] | None = None) -> int:
 
         fig, axes = plt.subplots(2, 2, figsize=(10, 7), constrained_layout=True)
         for ax, (light, key, title) in zip(axes.flat, PANELS, strict=True):
-            for label, points in curves.items():
-                xs = [p["samples"] for p in points if light in p]
-                ys = [p[light][key] for p in points if light in p]
-                ax.plot(xs, ys, marker="o", label=label)
+            for i, (label, points) in enumerate(curves.items()):
+                tiles = list(dict.fromkeys(p["tile"] for p in points))
+                for tile in tiles:
+                    xs = [p["samples"] for p in points if light in p and p["tile"] == tile]
+                    ys = [p[light][key] for p in points if light in p and p["tile"] == tile]
+                    name = label if tile == "whole" else f"{label} ({tile} tiles)"
+                    ax.plot(xs, ys, marker="o" if tile == "whole" else "s", markersize=3,
+                            linestyle="-" if tile == "whole" else "--", color=f"C{i}", label=name)
             ax.set_title(title if args.group == "all" else f"{title}, {args.group}")
             ax.set_xlabel("samples seen in the run" + (" (branches from their parent's point)" if any(offsets) else ""))
             ax.grid(alpha=0.3)

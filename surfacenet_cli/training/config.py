@@ -91,6 +91,9 @@ key                        meaning
                            ``lightings`` (``flash``, ``natural``), ``seed`` (of our renders),
                            ``size`` (square size of validation inputs), ``max_items`` (per
                            lighting), ``snapshot_items`` (rows of the contact sheet), ``batch_size``
+                           (images, or tiles, per forward), ``tile`` (0: whole images; a side: tiled
+                           as capture tiles; ``"trained"``: the largest crop trained at so far, the
+                           tile export advises) and ``overlap`` (null: export's default for the tile)
 ``checkpoint.every``       steps between ``last.pt`` rewrites
 ``checkpoint.keep_best``   also keep ``best.pt`` (lowest validation rendering RMSE)
 ``checkpoint.weights_every`` steps between slim weight snapshots ``weights/step_N.pt`` (0 = none):
@@ -183,6 +186,8 @@ DEFAULTS: dict[str, Any] = {
         "max_items": 0,
         "snapshot_items": 4,
         "batch_size": 4,
+        "tile": 0,
+        "overlap": None,
     },
     "checkpoint": {"every": 250, "keep_best": True, "weights_every": 0, "weights_keep": 0},
     "log_every": 10,
@@ -263,7 +268,9 @@ PRESETS: dict[str, dict[str, Any]] = {
             "scenes": {"natural_fraction": 0.3, "placement": {}},
             "num_workers": 1,
         },
-        "validation": {"every": 1000},
+        # Validation runs the generator the way capture runs the exported model: tiled at the
+        # largest crop trained at so far (a run at 96/128-px crops read 256-px tiles worse).
+        "validation": {"every": 1000, "tile": "trained"},
         # Weight snapshots (~12 MB each) for averaging the tail of the run before an export.
         "checkpoint": {"every": 200, "weights_every": 2000, "weights_keep": 8},
     },
@@ -430,6 +437,9 @@ def validate(config: Mapping[str, Any]) -> dict[str, Any]:
         value = config["checkpoint"].get(key, 0)
         if not isinstance(value, int) or isinstance(value, bool) or value < 0:
             raise InputError(f"config checkpoint.{key} must be a non-negative integer; got {value!r}")
+    from .validation import validation_tiles
+
+    validation_tiles(config, 0)
     bad = [x for x in config["validation"]["lightings"] if x not in _LIGHTINGS]
     if bad:
         raise InputError(f"config validation.lightings must be among {', '.join(_LIGHTINGS)}; got {bad}")

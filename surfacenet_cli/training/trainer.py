@@ -31,11 +31,17 @@ from torch import nn
 
 from . import distributed as ddp
 from .checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state, slim_checkpoint
-from .networks.generator import with_light
 from .seeding import derive_seed
-from .step import GanStep, precision_ctx
+from .step import GanStep
 from .stream import Batch, DataStream, load_split
-from .validation import build_validation_set, evaluate_generator, snapshot_indices, write_contact_sheet
+from .validation import (
+    build_validation_set,
+    evaluate_generator,
+    predict_maps,
+    snapshot_indices,
+    validation_tiles,
+    write_contact_sheet,
+)
 
 __all__ = ["StepReport", "TrainResult", "Trainer", "train", "with_refreshed_statistics"]
 
@@ -314,16 +320,15 @@ class Trainer:
         g.eval()
         try:
             val = self.config["validation"]
+            tile, overlap = validation_tiles(self.config, self.step)
             metrics = evaluate_generator(g, self.validation, device=self.device, precision=self.precision,
-                                         batch_size=int(val["batch_size"]))
+                                         batch_size=int(val["batch_size"]), tile=tile, overlap=overlap)
             idx = snapshot_indices(len(self.validation.names), int(val["snapshot_items"]))
             if idx:
                 images, truth = self.validation.images[idx], self.validation.svbrdf[idx]
-                x = images * 2.0 - 1.0
-                if getattr(g, "light_channels", 0) and self.validation.light is not None:
-                    x = with_light(x, self.validation.light[idx], g.light_channels)
-                with precision_ctx(self.device, self.precision):
-                    pred = g(x).float()
+                light = None if self.validation.light is None else self.validation.light[idx]
+                pred = predict_maps(g, images, light, device=self.device, precision=self.precision,
+                                    batch_size=int(val["batch_size"]), tile=tile, overlap=overlap)
                 try:
                     write_contact_sheet(self.run_dir / "snapshots" / f"step_{self.step:07d}.png",
                                         images, pred, truth)

@@ -16,12 +16,12 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..conventions import CHANNEL_SLICES
+from ..conventions import CHANNEL_SLICES, MAP_NAMES, TOTAL_CHANNELS
 from ..errors import InputError
 from .step import precision_ctx
 
-__all__ = ["ValidationSet", "build_validation_set", "capture_light_channels", "evaluate_generator", "snapshot_indices",
-           "write_contact_sheet"]
+__all__ = ["ValidationSet", "build_validation_set", "capture_light_channels", "evaluate_generator", "predict_maps",
+           "snapshot_indices", "validation_tiles", "write_contact_sheet"]
 
 
 @dataclass
@@ -105,27 +105,102 @@ def capture_light_channels(photo: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(channels.transpose(2, 0, 1))
 
 
+def validation_tiles(config: Mapping[str, Any], step: int) -> tuple[int, int]:
+    """``(tile, overlap)`` that validation runs the generator at, at ``step`` of a run of ``config``.
+
+    ``validation.tile``: ``0`` (or absent) = the whole image at once, ``(0, 0)``; an integer =
+    that tile side; ``"trained"`` = the largest crop side the run has trained at by ``step``
+    (:func:`curriculum.largest_crop`, the tile ``surfacenet export`` advises). ``validation.overlap``
+    ``None`` (or absent) = :func:`export.default_overlap` of the side.
+
+    Raises:
+        InputError: a tile that is not 0, ``"trained"`` or a positive multiple of 8, or an
+            overlap that is not an integer in [0, tile / 2).
+    """
+    from .curriculum import largest_crop, parse_crop_schedule
+    from .export import default_overlap
+
+    val = config.get("validation") or {}
+    tile, overlap = val.get("tile", 0), val.get("overlap")
+    if tile == "trained":
+        crop = int(config.get("crop_size", 256))
+        tile = largest_crop(parse_crop_schedule(config.get("crop_schedule"), crop), step,
+                            int(config.get("steps", 1)), default=crop)
+    if isinstance(tile, bool) or not isinstance(tile, int) or tile < 0 or tile % 8:
+        raise InputError(f'config validation.tile must be 0 (whole image), "trained" or a positive multiple of 8; '
+                         f"got {tile!r}")
+    if tile == 0:
+        return 0, 0
+    if overlap is None:
+        overlap = default_overlap(tile)
+    if isinstance(overlap, bool) or not isinstance(overlap, int) or not 0 <= 2 * overlap < tile:
+        raise InputError(f"config validation.overlap must be null or an integer in [0, tile/2) (tile {tile}); "
+                         f"got {overlap!r}")
+    return tile, overlap
+
+
+@torch.no_grad()
+def predict_maps(generator: nn.Module, images: torch.Tensor, light: torch.Tensor | None, *, device: torch.device,
+                 precision: str, batch_size: int = 4, tile: int = 0, overlap: int = 0) -> torch.Tensor:
+    """The generator's ``(N, 10, H, W)`` float32 maps of ``images`` ``(N, 3, H, W)`` sRGB in [0, 1].
+
+    ``light``: ``(N, C, H, W)`` light channels for a generator with light channels (``None``: light
+    unknown, zeros). ``tile`` 0 runs each batch of whole images; a positive ``tile`` runs every
+    image the way ``surfacenet capture`` does (:func:`surfacenet_cli.tiling.tiled_inference` with
+    ``overlap``, reflect padding, ``batch_size`` tiles per call, then
+    :func:`surfacenet_cli.session.finish_maps`: maps clipped to their ranges, normals unit length).
+    """
+    from .networks.generator import with_light
+
+    light_channels = int(getattr(generator, "light_channels", 0))
+    if tile <= 0:
+        preds = []
+        for i in range(0, images.shape[0], batch_size):
+            x = images[i: i + batch_size] * 2.0 - 1.0
+            if light_channels:
+                x = with_light(x, None if light is None else light[i: i + batch_size], light_channels)
+            with precision_ctx(device, precision):
+                preds.append(generator(x).float())
+        return torch.cat(preds)
+
+    from ..session import finish_maps
+    from ..tiling import plan_tiles, tiled_inference
+
+    def infer(batch: np.ndarray) -> np.ndarray:
+        with precision_ctx(device, precision):
+            return generator(torch.from_numpy(batch).to(device)).float().cpu().numpy()
+
+    out = []
+    for i in range(images.shape[0]):
+        photo = (images[i].float().cpu().numpy() * 2.0 - 1.0).transpose(1, 2, 0)
+        extra = None
+        if light_channels:
+            field = (np.zeros((light_channels, *photo.shape[:2]), np.float32) if light is None
+                     else light[i].float().cpu().numpy())
+            extra = lambda rows, cols, field=field: field[:, rows][:, :, cols]  # noqa: E731
+        grid = plan_tiles(photo.shape[0], photo.shape[1], tile=tile, overlap=overlap, multiple_of=8)
+        stack = np.ascontiguousarray(tiled_inference(np.ascontiguousarray(photo), grid, infer,
+                                                     out_channels=TOTAL_CHANNELS,
+                                                     batch=batch_size, extra=extra))
+        finish_maps(stack, MAP_NAMES)
+        out.append(torch.from_numpy(stack.transpose(2, 0, 1).copy()))
+    return torch.stack(out).to(images.device)
+
+
 @torch.no_grad()
 def evaluate_generator(generator: nn.Module, vset: ValidationSet, *, device: torch.device, precision: str,
-                       batch_size: int = 4) -> dict[str, Any]:
+                       batch_size: int = 4, tile: int = 0, overlap: int = 0) -> dict[str, Any]:
     """Mean paper metrics (:func:`metrics.svbrdf_metrics`) and the normal correlation
-    (:func:`metrics.normal_correlation`, ``normal_corr``) per lighting, per group and over all items.
+    (:func:`metrics.normal_correlation`, ``normal_corr``) per lighting, per group and over all items,
+    of the generator's maps (:func:`predict_maps`: whole images, or tiled as capture tiles).
 
     Returns ``{lighting: {"all": {metric: mean}, "<group>": {...}}, ..., "score": s}`` where ``s`` is
     the mean over lightings of the all-items rendering RMSE (lower is better; ``best.pt`` follows it).
     """
     from .metrics import normal_correlation, svbrdf_metrics
-    from .networks.generator import with_light
 
-    preds = []
-    light_channels = int(getattr(generator, "light_channels", 0))
-    for i in range(0, len(vset.names), batch_size):
-        x = vset.images[i : i + batch_size] * 2.0 - 1.0
-        if light_channels:
-            x = with_light(x, None if vset.light is None else vset.light[i : i + batch_size], light_channels)
-        with precision_ctx(device, precision):
-            preds.append(generator(x).float())
-    pred = torch.cat(preds)
+    pred = predict_maps(generator, vset.images, vset.light, device=device, precision=precision,
+                        batch_size=batch_size, tile=tile, overlap=overlap)
     per_item = svbrdf_metrics(pred, vset.svbrdf)
     per_item["normal_corr"] = normal_correlation(pred, vset.svbrdf)
     out: dict[str, Any] = {}
@@ -138,6 +213,8 @@ def evaluate_generator(generator: nn.Module, vset: ValidationSet, *, device: tor
             table[group] = {k: round(float(v[mask].float().nanmean()), 6) for k, v in per_item.items()}
         out[lighting] = table
     out["score"] = round(float(np.mean([out[li]["all"]["rendering"] for li in dict.fromkeys(vset.lightings)])), 6)
+    if tile:
+        out["tile"] = [int(tile), int(overlap)]
     return out
 
 

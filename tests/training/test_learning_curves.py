@@ -20,7 +20,7 @@ def load_script():
     return module
 
 
-def write_run(folder: Path, first_step: int, batch: int, log_every: int = 1) -> None:
+def write_run(folder: Path, first_step: int, batch: int, log_every: int = 1, tiled_from: int | None = None) -> None:
     folder.mkdir(parents=True)
     (folder / "config.json").write_text(json.dumps({"batch_size": batch, "log_every": log_every}))
     lines = []
@@ -30,6 +30,8 @@ def write_run(folder: Path, first_step: int, batch: int, log_every: int = 1) -> 
             record["validation"] = {light: {"all": {"normal_corr": step / 100, "rendering": 1 / step},
                                             "pbr": {"normal_corr": -step / 100, "rendering": 2 / step}}
                                     for light in ("flash", "natural")}
+            if tiled_from is not None and step >= tiled_from:
+                record["validation"]["tile"] = [128, 32]
         lines.append(json.dumps(record))
     (folder / "metrics.jsonl").write_text("\n".join(lines) + "\n")
 
@@ -65,6 +67,17 @@ def test_curves_of_one_validation_group(tmp_path, capsys):
     points = script.read_curve(tmp_path / "a", "pbr")
     assert [p["flash"]["normal_corr"] for p in points] == pytest.approx([-0.03, -0.06])
     assert script.read_curve(tmp_path / "a", "des19") == [
-        {"samples": s, "step": t, "seconds": pytest.approx(x)} for s, t, x in ((18, 3, 1.5), (36, 6, 3.0))]
+        {"samples": s, "step": t, "seconds": pytest.approx(x), "tile": "whole"} for s, t, x in ((18, 3, 1.5), (36, 6, 3.0))]
     assert script.main([str(tmp_path / "a"), "--group", "pbr"]) == 0
     assert "| a | 18 | 3 | -0.0300 | 0.6667 |" in capsys.readouterr().out
+
+
+def test_curves_keep_tiled_and_whole_image_validations_apart(tmp_path, capsys):
+    script = load_script()
+    write_run(tmp_path / "a", first_step=1, batch=6, tiled_from=5)
+    assert [p["tile"] for p in script.read_curve(tmp_path / "a")] == ["whole", "128/32"]
+    out = tmp_path / "curves.png"
+    assert script.main([str(tmp_path / "a"), "-o", str(out)]) == 0
+    table = capsys.readouterr().out
+    assert "| a | 18 | 3 |" in table and table.splitlines()[2].endswith("| whole |")
+    assert table.splitlines()[3].startswith("| a | 36 | 6 |") and table.splitlines()[3].endswith("| 128/32 |")

@@ -420,6 +420,23 @@ def test_validation_metrics_and_contact_sheet(tmp_path):
     assert record["validation"]["score"] == metrics["score"]
 
 
+def test_validation_tiled_at_the_trained_crop_scores_the_tiled_maps(tmp_path):
+    """``validation.tile: "trained"``: the loop validates at its crop side (48 here, on 64² items),
+    and the score is that of the tiled maps, not of whole-image ones."""
+    from surfacenet_cli.training.validation import evaluate_generator
+
+    cfg = with_data(tmp_path / "data", steps=2, crop_size=48,
+                    validation={"every": 2, "datasets": ["des19", "pbr"], "size": 64, "tile": "trained"})
+    trainer = Trainer(cfg, tmp_path / "run")
+    trainer.run()
+    metrics = trainer.metrics
+    assert metrics["tile"] == [48, 12]
+    g = trainer.inference_generator().eval()
+    kw = {"device": trainer.device, "precision": trainer.precision}
+    assert evaluate_generator(g, trainer.validation, tile=48, overlap=12, **kw)["score"] == metrics["score"]
+    assert evaluate_generator(g, trainer.validation, **kw)["score"] != metrics["score"]
+
+
 # ------------------------------------------------------------------------------ configs
 
 
