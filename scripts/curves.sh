@@ -34,7 +34,11 @@ candidate_args() {
     # flash photo in the paper's setting, the flash over the crop: does the tile-faithful
     # placement cost the centred-flash validation? (docs/training-log.md, session 10)
     centred-branch) echo "--fork ${FORK:-runs/curves/light-branch/last.pt} --set data.scenes.placement.centre_probability=1.0" ;;
-    *) echo "unknown candidate $1 (default-init, default-scratch, skips-init, lowlr-init, skips-scratch, light-branch, centred-branch)" >&2
+    # A fork of centred-branch at step 47,800 with each sample's roughness shifted in logit space
+    # (uniform in [-1, 1]): its fit of the training materials' roughness did not carry over to
+    # validation ones (0.129 vs 0.185 RMSE; docs/training-log.md, session 11).
+    roughshift-branch) echo "--fork ${FORK:-runs/curves/centred-branch/fork-point.pt} --set data.augment.roughness_shift=[-1,1]" ;;
+    *) echo "unknown candidate $1 (default-init, default-scratch, skips-init, lowlr-init, skips-scratch, light-branch, centred-branch, roughshift-branch)" >&2
        return 1 ;;
   esac
 }

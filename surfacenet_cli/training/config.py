@@ -84,7 +84,9 @@ key                        meaning
                            ``albedo_gain`` / ``albedo_saturation``: log-uniform ranges of the
                            diffuse recolouring (``datasets.recolour_albedo``; [1, 1] = off);
                            ``swap_normals`` / ``flat_normals``: share of samples given another
-                           material's normals / flat normals (``datasets.with_normals``; 0 = off)
+                           material's normals / flat normals (``datasets.with_normals``; 0 = off);
+                           ``roughness_shift``: uniform range of a per-sample shift of the
+                           roughness in logit space (``datasets.shift_roughness``; [0, 0] = off)
 ``data.num_workers``       loader processes preparing maps and photo crops (0: in-process, best
                            on a few CPU cores; rendering always runs on the training device)
 ``validation.*``           ``every`` (0 = off), ``datasets`` (split keys to validate on),
@@ -174,7 +176,8 @@ DEFAULTS: dict[str, Any] = {
         "scenes": {},
         "light": {"unknown_share": 0.3, "position_std": 0.04, "height_std": 0.2},
         "augment": {"flip": True, "rotate": True, "scale_range": [1.0, 1.0], "albedo_gain": [1.0, 1.0],
-                    "albedo_saturation": [1.0, 1.0], "swap_normals": 0.0, "flat_normals": 0.0},
+                    "albedo_saturation": [1.0, 1.0], "swap_normals": 0.0, "flat_normals": 0.0,
+                    "roughness_shift": [0.0, 0.0]},
         "num_workers": 0,
     },
     "validation": {
@@ -429,6 +432,12 @@ def validate(config: Mapping[str, Any]) -> dict[str, Any]:
         if (not isinstance(value, (list, tuple)) or len(value) != 2
                 or not all(isinstance(v, (int, float)) and v > 0 for v in value) or value[0] > value[1]):
             raise InputError(f"config data.augment.{key} must be [low, high] with 0 < low <= high; got {value!r}")
+    shift = augment.get("roughness_shift", [0.0, 0.0])
+    if (not isinstance(shift, (list, tuple)) or len(shift) != 2 or not all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and abs(v) <= 10 for v in shift)
+            or shift[0] > shift[1]):
+        raise InputError(f"config data.augment.roughness_shift must be [low, high] with -10 <= low <= high <= 10; "
+                         f"got {shift!r}")
     shares = [augment.get(key, 0.0) for key in ("swap_normals", "flat_normals")]
     if not all(isinstance(v, (int, float)) and 0 <= v <= 1 for v in shares) or sum(shares) > 1:
         raise InputError("config data.augment.swap_normals and flat_normals must be shares in [0, 1] "

@@ -251,6 +251,32 @@ def lift_roughness(svbrdf: torch.Tensor, offset: torch.Tensor | float) -> torch.
     return out
 
 
+#: Roughness values are kept this far inside (0, 1) before the logit (1 / 0 would be infinite).
+_LOGIT_EPS = 1e-3
+
+
+def shift_roughness(svbrdf: torch.Tensor, shift: torch.Tensor | float) -> torch.Tensor:
+    """The maps with the roughness moved by ``shift`` in logit space: ``σ(logit(r) + shift)``; a new tensor.
+
+    The map keeps its pattern and order (a monotone remap, no clipping), and stays in (0, 1);
+    ``shift = 0`` returns the roughness as it was (up to keeping it in [1e-3, 1 − 1e-3]). A
+    training photo rendered from the shifted maps shows the shifted roughness, so a material's
+    look alone no longer tells its roughness (``data.augment.roughness_shift``).
+
+    Args:
+        svbrdf: ``(B, 10, H, W)`` or ``(10, H, W)`` maps in the conventions.
+        shift: one number or one per item ``(B,)``.
+    """
+    out = svbrdf.clone()
+    sl = CHANNEL_SLICES["roughness"]
+    t = torch.as_tensor(shift, dtype=svbrdf.dtype, device=svbrdf.device)
+    if t.ndim == 1:
+        t = t.view(-1, *([1] * (svbrdf.ndim - 1)))
+    r = svbrdf[..., sl, :, :].clamp(_LOGIT_EPS, 1.0 - _LOGIT_EPS)
+    out[..., sl, :, :] = torch.sigmoid(torch.logit(r) + t)
+    return out
+
+
 def _log_uniform(lo: float, hi: float, generator: torch.Generator | None) -> float:
     u = float(torch.rand((), generator=generator))
     return math.exp(math.log(lo) + u * (math.log(hi) - math.log(lo)))

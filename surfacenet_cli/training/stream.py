@@ -314,6 +314,7 @@ class DataStream:
         self.albedo_saturation = tuple(float(v) for v in aug.get("albedo_saturation", (1.0, 1.0)))
         self.swap_normals = float(aug.get("swap_normals", 0.0))
         self.flat_normals = float(aug.get("flat_normals", 0.0))
+        self.roughness_shift = tuple(float(v) for v in aug.get("roughness_shift", (0.0, 0.0)))
         self.scenes = dict(data.get("scenes", {}))
         #: the light-offset channels' settings (``data.light``), or None without them.
         self.light = dict(data.get("light") or {}) if int(config["generator"].get("light_channels", 0)) else None
@@ -362,6 +363,8 @@ class DataStream:
         stored = [photo is not None for photo in photos]
         if self.swap_normals > 0 or self.flat_normals > 0:
             samples, names = self._remix_normals(samples, names, step, crop, keep=stored)
+        if self.roughness_shift != (0.0, 0.0):
+            samples = self._shift_roughness(samples, step, keep=stored)
         real = None
         if self.photos is not None and real_batch_size > 0:
             rg = step_generator(self.seed, step, self.rank, "real")
@@ -445,6 +448,19 @@ class DataStream:
             out_samples.append(maps)
             out_names.append(name)
         return out_samples, out_names
+
+    def _shift_roughness(self, samples: list[torch.Tensor], step: int, keep: Sequence[bool]) -> list[torch.Tensor]:
+        """Shift each sample's roughness by a uniform draw from ``roughness_shift`` in logit space
+        (:func:`datasets.shift_roughness`), except those marked in ``keep`` (stored photos show
+        their own roughness; their draws are made all the same). The draws have their own stream,
+        so turning this on leaves every other draw of the step unchanged."""
+        from .datasets import shift_roughness
+
+        lo, hi = self.roughness_shift
+        g = step_generator(self.seed, step, self.rank, "roughness")
+        shifts = (lo + (hi - lo) * torch.rand(len(samples), generator=g, dtype=torch.float64)).tolist()
+        return [maps if frozen else shift_roughness(maps, t)
+                for maps, t, frozen in zip(samples, shifts, keep, strict=True)]
 
     def render(self, part: dict[str, Any]) -> dict[str, Any]:
         """Add the photos (``image``) to a :meth:`materials` part, on its tensors' device.

@@ -271,7 +271,8 @@ def test_stored_photo_samples_keep_their_relief_and_albedo_and_the_others_their_
 
         return DataStream(tc.validate(cfg), rank=0, device=torch.device("cpu")).materials(2, 8, 0)
 
-    for augment in ({"flat_normals": 1.0}, {"albedo_gain": [0.5, 2.0], "albedo_saturation": [0.5, 1.5]}):
+    for augment in ({"flat_normals": 1.0}, {"albedo_gain": [0.5, 2.0], "albedo_saturation": [0.5, 1.5]},
+                    {"roughness_shift": [-1.5, 1.5]}):
         plain, stored = part(augment), part(augment, stored_photo_share=1.0)
         assert bool(stored["stored"].any()) and not bool(stored["stored"].all())
         for j, is_stored in enumerate(stored["stored"].tolist()):

@@ -717,6 +717,49 @@ def test_normal_remixing_changes_only_the_normals_of_the_chosen_share():
                                                             "data.augment.flat_normals=0.6"])
 
 
+def test_roughness_shift_moves_each_samples_roughness_by_one_logit_offset_in_range():
+    from surfacenet_cli.conventions import CHANNEL_SLICES
+    from surfacenet_cli.training.stream import DataStream
+
+    def part(shift):
+        cfg = tc.load_config(preset_name="tiny-test", overrides=[f"data.augment.roughness_shift={shift}"])
+        return DataStream(cfg, rank=0, device=torch.device("cpu")).materials(5, 8, 0)
+
+    sl = CHANNEL_SLICES["roughness"]
+    keep = torch.ones(10, dtype=torch.bool)
+    keep[sl] = False
+    plain, shifted = part("[0, 0]"), part("[-1.5, 1.5]")
+    assert torch.equal(shifted["svbrdf"][:, keep], plain["svbrdf"][:, keep]) and shifted["names"] == plain["names"]
+    # float64 reference: logit(r') - logit(r) is one number per sample, inside the range.
+    r0 = plain["svbrdf"][:, sl].double().clamp(1e-3, 1 - 1e-3)
+    r1 = shifted["svbrdf"][:, sl].double()
+    inside = (r0 > 0.02) & (r0 < 0.98)
+    offsets = []
+    for a, b, m in zip(r0, r1, inside, strict=True):
+        d = (torch.logit(b) - torch.logit(a))[m]
+        assert d.numel() > 100 and float(d.max() - d.min()) < 1e-3
+        offsets.append(float(d.mean()))
+    assert all(-1.5 - 1e-3 <= t <= 1.5 + 1e-3 for t in offsets) and max(offsets) - min(offsets) > 0.5
+    assert float(r1.min()) > 0 and float(r1.max()) < 1
+    with pytest.raises(InputError, match="roughness_shift must be"):
+        tc.load_config(preset_name="tiny-test", overrides=["data.augment.roughness_shift=[1, -1]"])
+
+
+def test_shift_roughness_is_a_monotone_logit_shift():
+    from surfacenet_cli.conventions import CHANNEL_SLICES
+    from surfacenet_cli.training.datasets import shift_roughness
+
+    maps = torch.rand(2, 10, 8, 8, dtype=torch.float64)
+    sl = CHANNEL_SLICES["roughness"]
+    out = shift_roughness(maps, torch.tensor([0.0, 2.0], dtype=torch.float64))
+    torch.testing.assert_close(out[0], maps[0].clone().index_put_((torch.tensor([sl.start]),),
+                                                                  maps[0, sl].clamp(1e-3, 1 - 1e-3)))
+    r = maps[1, sl].clamp(1e-3, 1 - 1e-3).numpy()
+    expected = 1 / (1 + (1 - r) / r * np.exp(-2.0))  # sigmoid(logit(r) + 2), written out
+    np.testing.assert_allclose(out[1, sl].numpy(), expected, rtol=1e-12)
+    assert torch.equal(out[:, :sl.start], maps[:, :sl.start]) and torch.equal(out[:, sl.stop:], maps[:, sl.stop:])
+
+
 # ------------------------------------------------------------------------------ weight average
 
 
