@@ -110,22 +110,19 @@ def validation_tiles(config: Mapping[str, Any], step: int) -> tuple[int, int]:
 
     ``validation.tile``: ``0`` (or absent) = the whole image at once, ``(0, 0)``; an integer =
     that tile side; ``"trained"`` = the largest crop side the run has trained at by ``step``
-    (:func:`curriculum.largest_crop`, the tile ``surfacenet export`` advises). ``validation.overlap``
+    (:func:`export.trained_tile`, the tile ``surfacenet export`` advises). ``validation.overlap``
     ``None`` (or absent) = :func:`export.default_overlap` of the side.
 
     Raises:
         InputError: a tile that is not 0, ``"trained"`` or a positive multiple of 8, or an
             overlap that is not an integer in [0, tile / 2).
     """
-    from .curriculum import largest_crop, parse_crop_schedule
-    from .export import default_overlap
+    from .export import default_overlap, trained_tile
 
     val = config.get("validation") or {}
     tile, overlap = val.get("tile", 0), val.get("overlap")
     if tile == "trained":
-        crop = int(config.get("crop_size", 256))
-        tile = largest_crop(parse_crop_schedule(config.get("crop_schedule"), crop), step,
-                            int(config.get("steps", 1)), default=crop)
+        tile = trained_tile({"config": config, "step": step})[0]
     if isinstance(tile, bool) or not isinstance(tile, int) or tile < 0 or tile % 8:
         raise InputError(f'config validation.tile must be 0 (whole image), "trained" or a positive multiple of 8; '
                          f"got {tile!r}")
