@@ -166,6 +166,32 @@ def test_normal_signal_script_separates_placement_from_strength():
     assert abs(shifted["correlation"]) < 0.1 and shifted["rmse"] > same["rmse_flat"]
 
 
+def test_diffuse_level_script_separates_level_from_pattern():
+    """scripts/diffuse_level.py: a prediction that is the truth at half its level has level 0.5
+    and no error left after the gain; one with the right level but another pattern keeps its error."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[2] / "scripts" / "diffuse_level.py"
+    spec = importlib.util.spec_from_file_location("diffuse_level", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+
+    rng = np.random.default_rng(0)
+    truth = rng.uniform(0.05, 0.8, (32, 32, 3))
+    same = module.level_errors(truth, truth)
+    assert same == {"rmse": pytest.approx(0.0, abs=1e-12), "level": pytest.approx(1.0),
+                    "gained": pytest.approx(0.0, abs=1e-12)}
+    half = module.level_errors(truth * 0.5, truth)
+    assert half["level"] == pytest.approx(0.5)
+    assert half["rmse"] == pytest.approx(float(np.sqrt(((truth * 0.5) ** 2).mean())))
+    assert half["gained"] == pytest.approx(0.0, abs=1e-9)
+    shuffled = rng.permutation(truth.reshape(-1, 3)).reshape(truth.shape)
+    other = module.level_errors(shuffled, truth)
+    assert other["level"] == pytest.approx(1.0)
+    # The best gain can only lower the error, and a wrong pattern keeps most of it.
+    assert 0.5 * other["rmse"] < other["gained"] <= other["rmse"]
+
+
 def test_real_photos_script_statistics():
     """scripts/real_photos.py: the blob share, chroma ratio and metal share on maps built to have
     known values."""
