@@ -39,8 +39,9 @@ candidate_args() {
     # validation ones (0.129 vs 0.185 RMSE; docs/training-log.md, session 11).
     roughshift-branch) echo "--fork ${FORK:-runs/curves/centred-branch/fork-point.pt} --set data.augment.roughness_shift=[-1,1]" ;;
     # A fork of roughshift-branch at step 58,000 with each material's albedo brightened or darkened
-    # (log-uniform gain in [0.5, 2]): the validation diffuse errors are mostly a wrong level, read
-    # from the look of a material rather than from the photo (docs/training-log.md, session 12).
+    # (log-uniform gain in [0.5, 2]), testing whether the look of a material sets the albedo level
+    # the model gives it. It does not; the level follows the photo's light, and the fork did worse
+    # over 3,000 steps (docs/training-log.md, session 12).
     albedo-branch) echo "--fork ${FORK:-runs/curves/roughshift-branch/fork-point.pt} --set data.augment.albedo_gain=[0.5,2] ${FORK_ARGS:-}" ;;
     *) echo "unknown candidate $1 (default-init, default-scratch, skips-init, lowlr-init, skips-scratch, light-branch, centred-branch, roughshift-branch, albedo-branch)" >&2
        return 1 ;;
