@@ -136,15 +136,20 @@ def test_shape_errors_are_clear():
         metrics.trivial_baseline(torch.zeros(1, 4, 4, 4))
 
 
+def _load_script(name: str):
+    """The module ``scripts/<name>.py`` (scripts are not a package)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name, Path(__file__).resolve().parents[2] / "scripts" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 def test_normal_signal_script_separates_placement_from_strength():
     """scripts/normal_signal.py: the truth itself correlates 1; the truth at a third of its slope
     still correlates 1 (with a lower amplitude); a shifted copy of the relief correlates ~0."""
-    import importlib.util
-
-    path = Path(__file__).resolve().parents[2] / "scripts" / "normal_signal.py"
-    spec = importlib.util.spec_from_file_location("normal_signal", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = _load_script("normal_signal")
 
     rng = np.random.default_rng(0)
     xy = rng.normal(0.0, 0.2, (64, 64, 2))
@@ -169,12 +174,7 @@ def test_normal_signal_script_separates_placement_from_strength():
 def test_diffuse_level_script_separates_level_from_pattern():
     """scripts/diffuse_level.py: a prediction that is the truth at half its level has level 0.5
     and no error left after the gain; one with the right level but another pattern keeps its error."""
-    import importlib.util
-
-    path = Path(__file__).resolve().parents[2] / "scripts" / "diffuse_level.py"
-    spec = importlib.util.spec_from_file_location("diffuse_level", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = _load_script("diffuse_level")
 
     rng = np.random.default_rng(0)
     truth = rng.uniform(0.05, 0.8, (32, 32, 3))
@@ -195,12 +195,7 @@ def test_diffuse_level_script_separates_level_from_pattern():
 def test_real_photos_script_statistics():
     """scripts/real_photos.py: the blob share, chroma ratio and metal share on maps built to have
     known values."""
-    import importlib.util
-
-    path = Path(__file__).resolve().parents[2] / "scripts" / "real_photos.py"
-    spec = importlib.util.spec_from_file_location("real_photos", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = _load_script("real_photos")
 
     photo = np.broadcast_to(np.array([0.8, 0.4, 0.2]), (10, 10, 3)).copy()  # chroma 0.75
     rough = np.full((10, 10, 1), 0.5)
@@ -219,13 +214,7 @@ def test_real_photos_script_statistics():
 
 
 def test_normal_correlation_matches_the_normal_signal_script_and_scores_flat_as_zero():
-    import importlib.util
-
-
-    spec = importlib.util.spec_from_file_location(
-        "normal_signal", Path(__file__).resolve().parents[2] / "scripts" / "normal_signal.py")
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
+    script = _load_script("normal_signal")
     g = torch.Generator().manual_seed(5)
     target = torch.rand(3, 10, 16, 16, generator=g)
     n = torch.randn(3, 3, 16, 16, generator=g) * 0.3
