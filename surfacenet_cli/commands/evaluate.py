@@ -65,8 +65,9 @@ def _write_json_atomically(path: Path, doc: dict) -> None:
               help="onnxruntime threads (0: all cores).")
 @click.option("--no-msssim", is_flag=True, help="Skip MS-SSIM (faster).")
 @click.option("--bars", is_flag=True,
-              help="Check the quality bars (flash: every map and rendering RMSE <= 0.6x baseline; "
-                   "natural: every map <= 0.7x baseline); exit 1 if one fails.")
+              help="Check the quality bars on the means (flash: every map RMSE <= 0.8x baseline, rendering "
+                   "<= 0.6x, normal correlation >= 0.5; natural: every map <= 0.7x, rendering <= 0.5x); "
+                   "exit 1 if one fails.")
 @click.option("--save-inputs", "save_inputs", type=click.Path(file_okay=False, path_type=Path),
               help="Also write each sample's input photo as {name}.png here (in {lighting}/ with --lighting both), "
                    "to run capture on them and compare with --predictions. Without --model or --predictions, "
@@ -174,8 +175,8 @@ def evaluate(data, split, subset, inputs, model, predictions, lighting, seed, si
                 "map_rmse": "stored [0, 1] encoding: normal (n + 1) / 2, other maps linear",
                 "results": [r.to_json() for r in reports],
                 "bars": [
-                    {"lighting": r.lighting, "group": r.group, "metric": r.metric, "ratio": r.ratio,
-                     "limit": r.limit, "passed": r.passed}
+                    {"lighting": r.lighting, "group": r.group, "metric": r.metric, "kind": r.kind,
+                     "value": r.value, "limit": r.limit, "passed": r.passed}
                     for r in results
                 ],
                 "warnings": warnings_seen,

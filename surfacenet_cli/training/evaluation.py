@@ -73,10 +73,12 @@ __all__ = [
 
 LIGHTINGS: tuple[str, ...] = ("flash", "natural")
 
-#: Issue 5's quality bars: lighting -> (metrics that must pass, max ratio to the baseline).
-QUALITY_BARS: dict[str, tuple[tuple[str, ...], float]] = {
-    "flash": ((*MAP_NAMES, "rendering"), 0.6),
-    "natural": (MAP_NAMES, 0.7),
+#: The 0.3.0 campaign's quality bars (issue 13), on the means over all materials: lighting ->
+#: ``(metric, kind, limit)``. ``ratio``: model ÷ baseline ≤ limit; ``min``: model ≥ limit
+#: (the flat baseline's normal correlation is 0, so no ratio exists for it).
+QUALITY_BARS: dict[str, tuple[tuple[str, str, float], ...]] = {
+    "flash": (*((m, "ratio", 0.8) for m in MAP_NAMES), ("rendering", "ratio", 0.6), ("normal_corr", "min", 0.5)),
+    "natural": (*((m, "ratio", 0.7) for m in MAP_NAMES), ("rendering", "ratio", 0.5)),
 }
 
 _RMSE_KEYS = (*MAP_NAMES, "rendering")
@@ -481,8 +483,10 @@ def evaluate(
         # Model and baseline in one batch of two against the same truth.
         with torch.no_grad():
             target_renders = M.eval_renders(target).expand(2, -1, -1, -1, -1)
-            both = M.svbrdf_metrics(torch.cat([pred, M.trivial_baseline(photo)]), target.expand(2, -1, -1, -1),
+            pair = torch.cat([pred, M.trivial_baseline(photo)])
+            both = M.svbrdf_metrics(pair, target.expand(2, -1, -1, -1),
                                     with_msssim=with_msssim, target_renders=target_renders)
+            both["normal_corr"] = M.normal_correlation(pair, target.expand(2, -1, -1, -1))
         rows.append({
             "name": sample.name,
             "group": sample.group,
@@ -500,29 +504,35 @@ def evaluate(
 
 @dataclass(frozen=True)
 class BarResult:
-    """One quality bar: ``metric`` ratio to the baseline ``<= limit`` under ``lighting``."""
+    """One quality bar under ``lighting``: ``kind`` ``ratio`` passes when ``value`` (model ÷
+    baseline) ``<= limit``, ``min`` when ``value`` (the model's mean) ``>= limit``."""
 
     lighting: str
     group: str
     metric: str
-    ratio: float
+    kind: str
+    value: float
     limit: float
 
     @property
     def passed(self) -> bool:
-        return not math.isnan(self.ratio) and self.ratio <= self.limit
+        if math.isnan(self.value):
+            return False
+        return self.value <= self.limit if self.kind == "ratio" else self.value >= self.limit
 
     def line(self) -> str:
         verdict = "PASS" if self.passed else "FAIL"
-        return (f"{verdict} {self.lighting} {self.group} {self.metric}: "
-                f"{self.ratio:.3f} x baseline (bar <= {self.limit:.2f})")
+        if self.kind == "ratio":
+            return (f"{verdict} {self.lighting} {self.group} {self.metric}: "
+                    f"{self.value:.3f} x baseline (bar <= {self.limit:.2f})")
+        return f"{verdict} {self.lighting} {self.group} {self.metric}: {self.value:+.3f} (bar >= {self.limit:.2f})"
 
 
 def check_bars(report: EvalReport, *, group: str = "all") -> list[BarResult]:
-    """Issue 5's quality bars (:data:`QUALITY_BARS`) on ``report``'s means of ``group``."""
-    metrics_needed, limit = QUALITY_BARS[report.lighting]
-    ratio = report.summary[group]["ratio"]
-    return [BarResult(report.lighting, group, m, ratio[m], limit) for m in metrics_needed]
+    """The quality bars (:data:`QUALITY_BARS`) on ``report``'s means of ``group``."""
+    entry = report.summary[group]
+    return [BarResult(report.lighting, group, metric, kind, entry["ratio" if kind == "ratio" else "model"][metric], limit)
+            for metric, kind, limit in QUALITY_BARS[report.lighting]]
 
 
 def format_table(report: EvalReport) -> str:
@@ -532,7 +542,11 @@ def format_table(report: EvalReport) -> str:
         lines.append(f"{report.lighting} lighting, {group} ({entry['n']} sample{'s' if entry['n'] != 1 else ''})")
         lines.append(f"  {'metric':<20}{'model':>10}{'baseline':>10}{'ratio':>8}")
         for key in entry["model"]:
-            label = f"RMSE {key}" if key in _RMSE_KEYS else key.replace("msssim_", "MS-SSIM ")
+            if key in _RMSE_KEYS:
+                label = f"RMSE {key}"
+            else:
+                label = "normal correlation" if key == "normal_corr" else key.replace("msssim_", "MS-SSIM ")
             m, b, r = entry["model"][key], entry["baseline"][key], entry["ratio"][key]
-            lines.append(f"  {label:<20}{m:>10.4f}{b:>10.4f}{r:>8.3f}")
+            ratio = "-" if math.isnan(r) else f"{r:.3f}"  # none for the flat normal's correlation of 0
+            lines.append(f"  {label:<20}{m:>10.4f}{b:>10.4f}{ratio:>8}")
     return "\n".join(lines)

@@ -111,7 +111,9 @@ def test_eval_bars_fail_for_the_baseline_and_pass_for_perfect_predictions(tmp_pa
     model = constant_model(tmp_path / "tiny.onnx")
     failed = run(["eval", "--model", str(model), "--data", str(tmp_path / "strips"), "--bars", "--no-msssim"])
     assert failed.exit_code == 1
-    assert "FAIL flash all normal: 1.000 x baseline (bar <= 0.60)" in failed.output
+    assert "FAIL flash all normal: 1.000 x baseline (bar <= 0.80)" in failed.output
+    # A flat normal has no correlation with the truth, and the correlation bar is absolute.
+    assert "FAIL flash all normal_corr: +0.000 (bar >= 0.50)" in failed.output
 
     # Perfect predictions, written as capture writes them ({name}_{map}.png16), for strip "a" only.
     preds = tmp_path / "preds"
@@ -127,7 +129,9 @@ def test_eval_bars_fail_for_the_baseline_and_pass_for_perfect_predictions(tmp_pa
     assert result.exit_code == 0, result.output + result.stderr
     assert "warning:" in result.stderr and "b_" in result.stderr  # b's predictions are missing: skipped
     assert "(1 sample)" in result.output
-    assert result.stdout.count("PASS") == 5 and "FAIL" not in result.stdout
+    # 4 maps + rendering ratios, and the true normals correlate perfectly with themselves.
+    assert result.stdout.count("PASS") == 6 and "FAIL" not in result.stdout
+    assert "PASS flash all normal_corr: +1.000 (bar >= 0.50)" in result.stdout
 
 
 def test_eval_split_file_with_des19_pairs_and_rendered_materials(tmp_path):

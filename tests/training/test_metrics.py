@@ -230,3 +230,27 @@ def test_normal_correlation_matches_the_normal_signal_script_and_scores_flat_as_
         assert float(got[i]) == pytest.approx(expected["correlation"], abs=1e-6)
     assert float(got[2]) == 0.0 and float(got[0]) > 0.5
     assert float(metrics.normal_correlation(target, target).min()) == pytest.approx(1.0, abs=1e-6)
+
+
+def test_quality_bars_pass_at_their_limits_and_fail_just_beyond():
+    from surfacenet_cli.training.evaluation import EvalReport, check_bars
+
+    def report(lighting: str, ratios: dict[str, float], corr: float) -> EvalReport:
+        # Baseline 0.2 for every RMSE; the model's RMSE is ratio x baseline.
+        model = {k: 0.2 * r for k, r in ratios.items()} | {"normal_corr": corr}
+        base = {k: 0.2 for k in ratios} | {"normal_corr": 0.0}
+        ratio = dict(ratios) | {"normal_corr": float("nan")}
+        return EvalReport(lighting, rows=[], summary={"all": {"n": 1, "model": model, "baseline": base, "ratio": ratio}})
+
+    at_limit = {m: 0.8 for m in MAP_NAMES} | {"rendering": 0.6}
+    flash = check_bars(report("flash", at_limit, 0.5))
+    assert [b.metric for b in flash] == [*MAP_NAMES, "rendering", "normal_corr"]
+    assert all(b.passed for b in flash)
+    beyond = check_bars(report("flash", at_limit | {"specular": 0.801}, 0.499))
+    assert {b.metric for b in beyond if not b.passed} == {"specular", "normal_corr"}
+
+    # Natural light: tighter map bar, a rendering bar, no correlation bar.
+    natural = check_bars(report("natural", {m: 0.7 for m in MAP_NAMES} | {"rendering": 0.51}, 0.0))
+    assert [b.metric for b in natural] == [*MAP_NAMES, "rendering"]
+    assert [b.metric for b in natural if not b.passed] == ["rendering"]
+    assert not check_bars(report("natural", {m: float("nan") for m in MAP_NAMES} | {"rendering": 0.1}, 0.0))[0].passed
