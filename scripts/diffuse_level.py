@@ -13,9 +13,12 @@ numbers are reported:
   squares over all pixels and channels, then clipped): what is left once the level is right.
 
 The means over materials of ``rmse`` and ``gained`` say how much of the diffuse error the level
-carries.
+carries. ``--rendering`` adds the rendering RMSE ``make eval`` reports (its 5 flash renderings of
+all four predicted maps against the truth's), as predicted and with the diffuse map at the best
+gain: what the renderings would score if the light level of the photo were known.
 
     .venv/bin/python scripts/diffuse_level.py models/surfacenet-compact.onnx other.onnx
+    .venv/bin/python scripts/diffuse_level.py MODEL.onnx --rendering
 """
 
 from __future__ import annotations
@@ -30,16 +33,45 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 
 
+def best_gain(predicted: np.ndarray, truth: np.ndarray) -> float:
+    """The least-squares gain of a linear diffuse map onto the truth (both clipped to [0, 1])."""
+    p = np.clip(predicted.astype(np.float64), 0.0, 1.0)
+    t = np.clip(truth.astype(np.float64), 0.0, 1.0)
+    pp = float((p * p).sum())
+    return float((p * t).sum()) / pp if pp > 0 else 1.0
+
+
 def level_errors(predicted: np.ndarray, truth: np.ndarray) -> dict[str, float]:
     """``rmse``, ``level`` and ``gained`` (module docstring) of one ``(H, W, 3)`` linear diffuse map."""
     p = np.clip(predicted.astype(np.float64), 0.0, 1.0)
     t = np.clip(truth.astype(np.float64), 0.0, 1.0)
     rmse = float(np.sqrt(((p - t) ** 2).mean()))
-    pp = float((p * p).sum())
-    gain = float((p * t).sum()) / pp if pp > 0 else 1.0
+    gain = best_gain(predicted, truth)
     gained = float(np.sqrt(((np.clip(p * gain, 0.0, 1.0) - t) ** 2).mean()))
     level = float(p.mean() / t.mean()) if t.mean() > 0 else float("nan")
     return {"rmse": rmse, "level": level, "gained": gained}
+
+
+def rendering_errors(predicted: dict[str, np.ndarray], truth: dict[str, np.ndarray]) -> dict[str, float]:
+    """``rendering`` and ``rendering_gained`` (module docstring) of one material's maps
+    (``{map: (H, W, C) float32}`` in the conventions, as :func:`evaluation.predict_maps` returns)."""
+    import torch
+
+    from surfacenet_cli.training import metrics
+    from surfacenet_cli.training.materials import stack_maps
+
+    def tensor(maps: dict[str, np.ndarray]) -> torch.Tensor:
+        return torch.from_numpy(np.ascontiguousarray(np.moveaxis(stack_maps(maps), -1, 0)))[None].float()
+
+    gained = dict(predicted)
+    gained["diffuse"] = np.clip(predicted["diffuse"] * best_gain(predicted["diffuse"], truth["diffuse"]),
+                                0.0, 1.0).astype(np.float32)
+    target = tensor(truth)
+    with torch.no_grad():
+        renders = metrics.eval_renders(target).expand(2, -1, -1, -1, -1)
+        both = metrics.rendering_rmse(torch.cat([tensor(predicted), tensor(gained)]), target.expand(2, -1, -1, -1),
+                                      target_renders=renders)
+    return {"rendering": float(both[0]), "rendering_gained": float(both[1])}
 
 
 def main() -> int:
@@ -50,6 +82,8 @@ def main() -> int:
     parser.add_argument("--lighting", default="flash,natural")
     parser.add_argument("--tile", type=int, default=None, help="default: each model's advice")
     parser.add_argument("--overlap", type=int, default=None)
+    parser.add_argument("--rendering", action="store_true",
+                        help="also the rendering RMSE, as predicted and with the diffuse at the best gain")
     parser.add_argument("--json-out", default=None)
     args = parser.parse_args()
 
@@ -63,17 +97,21 @@ def main() -> int:
             truth = sample.maps["diffuse"]
             cells = [f"{lighting:7s} {sample.name[:28]:28s} true mean {truth.mean():.3f}"]
             for name, generator in generators.items():
-                pred = predict_maps(generator, sample.photo, tile=args.tile, overlap=args.overlap)["diffuse"]
-                e = level_errors(pred, truth)
+                maps = predict_maps(generator, sample.photo, tile=args.tile, overlap=args.overlap)
+                e = level_errors(maps["diffuse"], truth)
+                cell = f"{name} {e['rmse']:.3f} level {e['level']:.2f} gained {e['gained']:.3f}"
+                if args.rendering:
+                    e |= rendering_errors(maps, sample.maps)
+                    cell += f" rendering {e['rendering']:.3f} gained {e['rendering_gained']:.3f}"
                 records.append({"lighting": lighting, "name": sample.name, "model": name, **e})
-                cells.append(f"{name} {e['rmse']:.3f} level {e['level']:.2f} gained {e['gained']:.3f}")
+                cells.append(cell)
             print(" | ".join(cells), flush=True)
-    print("\nmeans over materials (rmse / gained)")
+    keys = ["rmse", "gained", *(["rendering", "rendering_gained"] if args.rendering else [])]
+    print(f"\nmeans over materials ({' / '.join(keys)})")
     for lighting in args.lighting.split(","):
         for name in generators:
             rows = [r for r in records if r["lighting"] == lighting and r["model"] == name]
-            print(f"{lighting:7s} {name:24s} {np.mean([r['rmse'] for r in rows]):.4f} / "
-                  f"{np.mean([r['gained'] for r in rows]):.4f}")
+            print(f"{lighting:7s} {name:24s} " + " / ".join(f"{np.mean([r[k] for r in rows]):.4f}" for k in keys))
     if args.json_out:
         Path(args.json_out).write_text(json.dumps(records, indent=1))
     return 0

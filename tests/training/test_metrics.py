@@ -10,7 +10,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from surfacenet_cli.conventions import CHANNEL_SLICES, MAP_NAMES  # noqa: E402
+from surfacenet_cli.conventions import CHANNEL_SLICES, MAP_NAMES, MAPS  # noqa: E402
 from surfacenet_cli.training import metrics, render  # noqa: E402
 
 D, N, R, S = (CHANNEL_SLICES[m] for m in MAP_NAMES)
@@ -190,6 +190,17 @@ def test_diffuse_level_script_separates_level_from_pattern():
     assert other["level"] == pytest.approx(1.0)
     # The best gain can only lower the error, and a wrong pattern keeps most of it.
     assert 0.5 * other["rmse"] < other["gained"] <= other["rmse"]
+
+    # Renderings: the truth with its albedo at half its level renders wrong as predicted, and
+    # exactly right once the diffuse has its best gain; a wrong normal is not something a gain fixes.
+    parts = torch.split(material(batch=1, size=64), [MAPS[m].channels for m in MAP_NAMES], 1)
+    maps = {m: t[0].permute(1, 2, 0).numpy() for m, t in zip(MAP_NAMES, parts, strict=True)}
+    dim = dict(maps, diffuse=maps["diffuse"] * 0.5)
+    r = module.rendering_errors(dim, maps)
+    assert r["rendering"] > 0.01 and r["rendering_gained"] == pytest.approx(0.0, abs=1e-5)
+    tilted = dict(dim, normal=np.broadcast_to(np.float32([0.3, 0.0, 0.954]), maps["normal"].shape))
+    r = module.rendering_errors(tilted, maps)
+    assert r["rendering_gained"] > 0.01
 
 
 def test_real_photos_script_statistics():
