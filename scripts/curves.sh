@@ -43,7 +43,13 @@ candidate_args() {
     # the model gives it. It does not; the level follows the photo's light, and the fork did worse
     # over 3,000 steps (docs/training-log.md, session 12).
     albedo-branch) echo "--fork ${FORK:-runs/curves/roughshift-branch/fork-point.pt} --set data.augment.albedo_gain=[0.5,2] ${FORK_ARGS:-}" ;;
-    *) echo "unknown candidate $1 (default-init, default-scratch, skips-init, lowlr-init, skips-scratch, light-branch, centred-branch, roughshift-branch, albedo-branch)" >&2
+    # Issue 13 item 6: a fork of roughshift-branch at step 76,000 that shows each material from
+    # 4x closer to 2x farther (crop windows log-uniform in [0.25, 2] of the crop side), so relief
+    # 4-8x wider than the training materials' is in training. Both it and the control (the long
+    # run resumed with RESUME_ARGS="--set steps=80000") stay in the 192/256 crop phase (the last
+    # 5 % of 80,000 steps) on the same data stream.
+    zoom-branch) echo "--fork ${FORK:-runs/curves/roughshift-branch/fork-point-76000.pt} --set steps=80000 --set data.augment.scale_range=[0.25,2]" ;;
+    *) echo "unknown candidate $1 (default-init, default-scratch, skips-init, lowlr-init, skips-scratch, light-branch, centred-branch, roughshift-branch, albedo-branch, zoom-branch)" >&2
        return 1 ;;
   esac
 }
