@@ -46,7 +46,7 @@ def level_errors(predicted: np.ndarray, truth: np.ndarray) -> dict[str, float]:
     p = np.clip(predicted.astype(np.float64), 0.0, 1.0)
     t = np.clip(truth.astype(np.float64), 0.0, 1.0)
     rmse = float(np.sqrt(((p - t) ** 2).mean()))
-    gain = best_gain(predicted, truth)
+    gain = best_gain(p, t)
     gained = float(np.sqrt(((np.clip(p * gain, 0.0, 1.0) - t) ** 2).mean()))
     level = float(p.mean() / t.mean()) if t.mean() > 0 else float("nan")
     return {"rmse": rmse, "level": level, "gained": gained}
@@ -58,10 +58,7 @@ def rendering_errors(predicted: dict[str, np.ndarray], truth: dict[str, np.ndarr
     import torch
 
     from surfacenet_cli.training import metrics
-    from surfacenet_cli.training.materials import stack_maps
-
-    def tensor(maps: dict[str, np.ndarray]) -> torch.Tensor:
-        return torch.from_numpy(np.ascontiguousarray(np.moveaxis(stack_maps(maps), -1, 0)))[None].float()
+    from surfacenet_cli.training.evaluation import maps_tensor as tensor
 
     gained = dict(predicted)
     gained["diffuse"] = np.clip(predicted["diffuse"] * best_gain(predicted["diffuse"], truth["diffuse"]),

@@ -66,6 +66,7 @@ __all__ = [
     "build_eval_set",
     "predict_maps",
     "load_predictions",
+    "maps_tensor",
     "evaluate",
     "check_bars",
     "format_table",
@@ -416,7 +417,8 @@ class EvalReport:
         return {"lighting": self.lighting, "summary": self.summary, "samples": self.rows, "skipped": self.skipped}
 
 
-def _tensor(maps: Mapping[str, np.ndarray]) -> torch.Tensor:
+def maps_tensor(maps: Mapping[str, np.ndarray]) -> torch.Tensor:
+    """``{map: (H, W, C) float32}`` in the conventions -> ``(1, 10, H, W)`` float32, what the metrics take."""
     return torch.from_numpy(np.ascontiguousarray(np.moveaxis(stack_maps(maps), -1, 0)))[None]
 
 
@@ -475,18 +477,17 @@ def evaluate(
             if on_sample is not None:
                 on_sample(i + 1, len(samples))
             continue
-        target = _tensor(sample.maps)
-        pred = _tensor(predicted)
+        target = maps_tensor(sample.maps)
+        pred = maps_tensor(predicted)
         if pred.shape != target.shape:
             raise DatasetError(f"{sample.name}: prediction is {tuple(pred.shape[-2:])}, truth {tuple(target.shape[-2:])}")
         photo = torch.from_numpy(np.ascontiguousarray(np.moveaxis(sample.photo, -1, 0)))[None].float()
         # Model and baseline in one batch of two against the same truth.
         with torch.no_grad():
             target_renders = M.eval_renders(target).expand(2, -1, -1, -1, -1)
-            pair = torch.cat([pred, M.trivial_baseline(photo)])
-            both = M.svbrdf_metrics(pair, target.expand(2, -1, -1, -1),
-                                    with_msssim=with_msssim, target_renders=target_renders)
-            both["normal_corr"] = M.normal_correlation(pair, target.expand(2, -1, -1, -1))
+            pair, targets = torch.cat([pred, M.trivial_baseline(photo)]), target.expand(2, -1, -1, -1)
+            both = M.svbrdf_metrics(pair, targets, with_msssim=with_msssim, target_renders=target_renders)
+            both["normal_corr"] = M.normal_correlation(pair, targets)
         rows.append({
             "name": sample.name,
             "group": sample.group,
