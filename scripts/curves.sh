@@ -47,7 +47,8 @@ candidate_args() {
     # 4x closer to 2x farther (crop windows log-uniform in [0.25, 2] of the crop side), so relief
     # 4-8x wider than the training materials' is in training. Both it and the control (the long
     # run resumed with RESUME_ARGS="--set steps=80000") stay in the 192/256 crop phase (the last
-    # 5 % of 80,000 steps) on the same data stream.
+    # 5 % of 80,000 steps) on the same data stream. It beat the control and is the long run since
+    # (resumed with RESUME_ARGS="--set steps=84000"; docs/training-log.md, session 14).
     zoom-branch) echo "--fork ${FORK:-runs/curves/roughshift-branch/fork-point-76000.pt} --set steps=80000 --set data.augment.scale_range=[0.25,2]" ;;
     *) echo "unknown candidate $1 (default-init, default-scratch, skips-init, lowlr-init, skips-scratch, light-branch, centred-branch, roughshift-branch, albedo-branch, zoom-branch)" >&2
        return 1 ;;
