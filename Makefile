@@ -68,8 +68,9 @@ train-gpu:
 	$(MAKE) train PRESET=compact-gpu
 
 bench-train: install
-	$(PY) benchmarks/bench_train.py --configs compact --modes bf16 --real --disc-base 32 --threads 2
-	# The real loop of the default preset beside 0.2.1's (its commit's code and preset), one run.
+	$(PY) benchmarks/bench_train.py --configs compact --modes auto --real --disc-base 32 --threads 2
+	# The real loop of the default preset beside 0.2.1's (its commit's code and preset), one run,
+	# each at this machine's fastest precision (bf16 only where the CPU has it natively).
 	$(PY) benchmarks/bench_pipeline.py --preset compact-cpu --baseline $(BASELINE):compact-cpu
 
 fidelity: install

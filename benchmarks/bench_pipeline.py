@@ -20,6 +20,11 @@ reports them, the share of each part of the step, and the data stream's own cost
 in-process (hidden behind the step when loader workers prepare it).
 
     python benchmarks/bench_pipeline.py --preset compact-cpu --baseline 4791bc1:compact-cpu
+
+Precision: every recipe runs at the one this machine computes fastest. A baseline whose preset
+asks for bf16 runs in fp32 on a CPU without native bf16 (no AMX or AVX-512 BF16), where oneDNN
+emulates it at many times the cost (15x a generator step on a 2-core AVX2 EPYC): a ratio against
+that would measure the emulation, not the loop. The table says which precision each recipe ran at.
 """
 
 from __future__ import annotations
@@ -53,10 +58,11 @@ def _worker(args: argparse.Namespace) -> int:
                  *args.set]
     config = load_config(preset_name=args.preset, overrides=overrides)
     total = int(config["steps"])
-    out: dict = {"preset": args.preset, "phases": []}
+    out: dict = {"preset": args.preset, "phases": [], "precision": str(config["precision"])}
     points = _sample_points(config, args.phases)
     with tempfile.TemporaryDirectory(prefix="bench-pipeline-") as tmp:
         trainer = Trainer(config, tmp)
+        out["precision"] = str(trainer.precision)  # "auto" resolved, where the code knows it
         import inspect
 
         # Versions whose loop reports per-part timings (Trainer.run(profile=True)) are profiled.
@@ -156,6 +162,19 @@ def _run(label: str, code_root: Path, preset: str, args: argparse.Namespace,
     return result
 
 
+def _fastest_precision(args: argparse.Namespace) -> list[str]:
+    """Overrides that run an older recipe at this machine's fastest precision: fp32 where bf16 is
+    not native (older code knows no ``auto``); nothing where it is (its own preset's choice), or
+    where ``--set precision=...`` chose for every recipe."""
+    if any(item.startswith("precision=") for item in args.set):
+        return []
+    import torch
+
+    from surfacenet_cli.training.step import native_bf16
+
+    return [] if native_bf16(torch.device("cpu")) else ["precision=fp32"]
+
+
 def summarise(result: dict) -> dict:
     """Weighted totals over the sample points: per step, the points' mean seconds, samples and
     crop pixels are weighted by the points' weights (their shares of the run)."""
@@ -178,6 +197,7 @@ def summarise(result: dict) -> dict:
                 if key != "data":  # the same reading as data_seconds, listed as waiting for data
                     parts[key] = parts.get(key, 0.0) + w * value
     return {"seconds": seconds, "samples": samples, "pixels": pixels, "steps": steps, "weights": weights,
+            "precision": result.get("precision", "?"),
             "crop": (pixels / samples) ** 0.5, "parts": parts, "data_wait": data_wait,
             "data_cost": result.get("data_cost", {})}
 
@@ -185,13 +205,14 @@ def summarise(result: dict) -> dict:
 def report(results: list[dict], baseline_label: str | None) -> str:
     rows = {r["label"]: summarise(r) for r in results}
     base = rows.get(baseline_label) if baseline_label else None
-    lines = ["| recipe | steps timed | mean crop (px) | s/step | samples/s | samples/h | crop Mpx/s |"
+    lines = ["| recipe | precision | steps timed | mean crop (px) | s/step | samples/s | samples/h | crop Mpx/s |"
              + (" samples/h ratio | Mpx/s ratio |" if base else ""),
-             "|---|---|---|---|---|---|---|" + ("---|---|" if base else "")]
+             "|---|---|---|---|---|---|---|---|" + ("---|---|" if base else "")]
     for label, row in rows.items():
         rate = row["samples"] / row["seconds"]
         mpx = row["pixels"] / row["seconds"] / 1e6
-        line = (f"| {label} | {row['steps']} | {row['crop']:.0f} | {row['seconds'] / row['weights']:.3f} | "
+        line = (f"| {label} | {row['precision']} | {row['steps']} | {row['crop']:.0f} | "
+                f"{row['seconds'] / row['weights']:.3f} | "
                 f"{rate:.2f} | {rate * 3600:,.0f} | {mpx:.3f} |")
         if base:
             base_rate = base["samples"] / base["seconds"]
@@ -243,7 +264,7 @@ def main(argv: list[str] | None = None) -> int:
             rev, _, preset = args.baseline.partition(":")
             root = _extract(rev, Path(tmp))
             baseline_label = f"{preset} @ {rev}"
-            results.append(_run(baseline_label, root, preset or "compact-cpu", args))
+            results.append(_run(baseline_label, root, preset or "compact-cpu", args, _fastest_precision(args)))
         for preset in presets:
             results.append(_run(f"{preset} @ this checkout", REPO, preset, args))
         for variant in args.variant:

@@ -33,6 +33,7 @@ from surfacenet_cli.training.networks import (  # noqa: E402
     count_flops,
     count_parameters,
 )
+from surfacenet_cli.training.step import resolve_precision  # noqa: E402
 
 
 def train_step(gen, disc, opt_g, opt_d, photo, target, real_photo, *, bf16: bool, alpha: float = 0.2) -> None:
@@ -88,7 +89,7 @@ def bench(name: str, *, batch: int, size: int, steps: int, warmup: int, modes: l
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--configs", default=",".join(GENERATORS), help="comma-separated generator presets")
-    parser.add_argument("--modes", default="fp32,bf16")
+    parser.add_argument("--modes", default="fp32,bf16", help="fp32, bf16 and/or auto (this machine's choice)")
     parser.add_argument("--batch", type=int, default=6)
     parser.add_argument("--size", type=int, default=256)
     parser.add_argument("--steps", type=int, default=2, help="timed steps (median reported)")
@@ -103,8 +104,10 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         parser.error(f"unknown config(s) {', '.join(unknown)}; valid: {', '.join(GENERATORS)}")
     modes = [m.strip() for m in args.modes.split(",")]
-    if not set(modes) <= {"fp32", "bf16"}:
-        parser.error("--modes takes fp32 and/or bf16")
+    if not set(modes) <= {"fp32", "bf16", "auto"}:
+        parser.error("--modes takes fp32, bf16 and/or auto")
+    # auto: the precision `surfacenet train` takes on this machine (bf16 only where it is native).
+    modes = list(dict.fromkeys(resolve_precision(m, torch.device("cpu")) for m in modes))
     disc_config = {"name": "patch", "base": args.disc_base}
     rows = [bench(n, batch=args.batch, size=args.size, steps=args.steps, warmup=args.warmup, modes=modes,
                   real=args.real, disc_config=disc_config) for n in names]

@@ -50,15 +50,28 @@ candidate_args() {
     # 5 % of 80,000 steps) on the same data stream. It beat the control and is the long run since
     # (resumed with RESUME_ARGS="--set steps=84000"; docs/training-log.md, session 14).
     zoom-branch) echo "--fork ${FORK:-runs/curves/roughshift-branch/fork-point-76000.pt} --set steps=80000 --set data.augment.scale_range=[0.25,2]" ;;
-    *) echo "unknown candidate $1 (default-init, default-scratch, skips-init, lowlr-init, skips-scratch, light-branch, centred-branch, roughshift-branch, albedo-branch, zoom-branch)" >&2
+    # The long run's recipe from 0.2.1's weights in one run (light channels, every flash over the
+    # crop, the roughness shift, the zoom range, an 84,000-step cosine): session 15 found runs/
+    # gone with the zoom-branch lineage in it, and restarted from the committed checkpoint.
+    recipe-init) echo "--init-from $INIT --set steps=84000 --set generator.light_channels=3 --set data.scenes.placement.centre_probability=1.0 --set data.augment.roughness_shift=[-1,1] --set data.augment.scale_range=[0.25,2]" ;;
+    *) echo "unknown candidate $1 (default-init, default-scratch, skips-init, lowlr-init, skips-scratch, light-branch, centred-branch, roughshift-branch, albedo-branch, zoom-branch, recipe-init)" >&2
        return 1 ;;
   esac
 }
 
+# The long run's slim checkpoint, committed at the end of each session so that a machine without
+# runs/ resumes it (session 15 found runs/ gone and a 613 k-sample lineage with it).
+LONG_RUN=${LONG_RUN:-recipe-init}
+LONG_RUN_CHECKPOINT=${LONG_RUN_CHECKPOINT:-models/checkpoints/long-run.pt}
+
 for name in "$@"; do
   out=runs/curves/$name
   args=$(candidate_args "$name") || exit 2
-  if [ -f "$out/last.pt" ]; then
+  if [ ! -f "$out/last.pt" ] && [ "$name" = "$LONG_RUN" ] && [ -f "$LONG_RUN_CHECKPOINT" ]; then
+    echo "$(date -u +%H:%M:%S) $name: no $out/last.pt; resuming the committed $LONG_RUN_CHECKPOINT"
+    # shellcheck disable=SC2206
+    cmd=("$BIN/surfacenet" train --resume "$LONG_RUN_CHECKPOINT" -o "$out" -q ${RESUME_ARGS:-})
+  elif [ -f "$out/last.pt" ]; then
     # RESUME_ARGS (e.g. "--set checkpoint.weights_every=2000") changes a resumed run's config;
     # the change stays in its checkpoints.
     # shellcheck disable=SC2206

@@ -44,8 +44,9 @@ def _presets() -> list[str]:
 @click.option("--stop-after", type=click.IntRange(min=1), default=None,
               help="Do at most this many steps in this invocation, then checkpoint and exit 0.")
 @click.option("--device", default=None, help="cpu, cuda, cuda:N or auto [default: from the config].")
-@click.option("--precision", type=click.Choice(["bf16", "fp32"]), default=None,
-              help="bf16 autocast (CPU and CUDA) or fp32 [default: from the config].")
+@click.option("--precision", type=click.Choice(["auto", "bf16", "fp32"]), default=None,
+              help="bf16 autocast, fp32, or auto: bf16 where the device computes it in hardware "
+                   "(CUDA, AMX or AVX-512 BF16 CPUs) [default: from the config].")
 @click.option("--resume", "resume", is_flag=False, flag_value="", default=None, metavar="[CKPT]",
               help="Continue a run from CKPT (default: RUN_DIR/last.pt); model, data and seed come from it.")
 @click.option("--init-from", type=click.Path(dir_okay=False, exists=True), default=None,
@@ -136,6 +137,9 @@ def _run(config: dict, out: Path, checkpoint: Path | None, init_from: str | None
 
     previous = {sig: signal.signal(sig, on_signal) for sig in _EXIT}
     main = trainer.dist.is_main
+    if main and not quiet:
+        how = " (auto: bf16 where the device computes it in hardware)" if config["precision"] == "auto" else ""
+        click.echo(f"training on {trainer.device}, precision {trainer.precision}{how}", err=True)
     total = int(trainer.config["steps"])
     end = total if stop_after is None else min(total, trainer.step + stop_after)
     bar = tqdm(total=end, initial=trainer.step, unit="step", file=sys.stderr, dynamic_ncols=True,

@@ -21,7 +21,8 @@ key                        meaning
 ``channels_last``          keep the networks and their inputs in channels-last memory order
                            (oneDNN's preferred layout on CPU: ~1.4x faster generator steps here)
 ``device``                 ``cpu``, ``cuda``, ``cuda:N`` or ``auto``
-``precision``              ``bf16`` (autocast) or ``fp32``
+``precision``              ``bf16`` (autocast), ``fp32``, or ``auto``: bf16 where the device
+                           computes it in hardware (CUDA, AMX or AVX-512 BF16 CPUs), else fp32
 ``num_threads``            torch intra-op threads, 0 = torch's default
 ``deterministic``          ``torch.use_deterministic_algorithms(True)``
 ``generator``              dict for ``networks.build_generator``
@@ -142,7 +143,7 @@ DEFAULTS: dict[str, Any] = {
     "crop_schedule": [],
     "channels_last": False,
     "device": "auto",
-    "precision": "bf16",
+    "precision": "auto",
     "num_threads": 0,
     "deterministic": False,
     "generator": {"name": "paper"},
@@ -223,11 +224,13 @@ PRESETS: dict[str, dict[str, Any]] = {
     },
     # The compact default trained on 2 CPU cores (measured by `make bench-train`, docs/training.md):
     # a crop-size curriculum (most steps at 96-128 px, larger sides late), the adversarial part every
-    # 4th step, channels-last networks, warm-up then cosine decay over the campaign's 70 k steps
-    # (420 k samples); higher lr than the paper's 4e-5, which needs its 250 k steps.
+    # 4th step, channels-last networks, warm-up then cosine decay over the campaign's 84 k steps
+    # (504 k samples); higher lr than the paper's 4e-5, which needs its 250 k steps. Light channels,
+    # centred flash photos, the roughness shift and the zoom range are the long run's forks that
+    # beat their parents at equal budget (docs/training-log.md, sessions 8-14).
     "compact-cpu": {
         "name": "compact-cpu",
-        "steps": 70_000,
+        "steps": 84_000,
         "batch_size": 6,
         "crop_size": 256,
         "crop_schedule": _CPU_CROP_SCHEDULE,
@@ -240,7 +243,9 @@ PRESETS: dict[str, dict[str, Any]] = {
         "num_threads": 2,
         "real_batch_size": 3,
         # No ASPP image pooling: capture's tiles then agree (the pooled summary differs per tile).
-        "generator": {"name": "compact", "aspp_image_pooling": False},
+        # Light channels: where the flash is relative to each pixel (exact in training, estimated
+        # from the photo at capture), so a tile far from the highlight still knows the light.
+        "generator": {"name": "compact", "aspp_image_pooling": False, "light_channels": 3},
         # Half the paper's discriminator width: ~4x fewer D FLOPs, in proportion to the compact G.
         "discriminator": {"name": "patch", "base": 32},
         "optimizer": {"lr": 2e-4},
@@ -266,9 +271,16 @@ PRESETS: dict[str, dict[str, Any]] = {
                 {"type": "deschaintre", "path": "des19/gt", "weight": 0.4, "split": "des19",
                  "authors_share": 0.5, "stored_photo_share": 0.3, "input_path": "des19/input"},
             ],
-            # Flash crops rendered as tiles of larger phone photos (scenes.TilePlacement defaults):
-            # capture's tiles of a 2048² photo mostly never see the highlight.
-            "scenes": {"natural_fraction": 0.3, "placement": {}},
+            # Every flash photo in the paper's setting, the flash over the crop. Tiles of larger
+            # photos (scenes.TilePlacement, 65 % of flash photos at its defaults) made the model
+            # call white dielectrics metal (flash specular 0.096 against 0.048 centred), and the
+            # centred fork read off-centre tiles as well as its parent (session 10); the light
+            # channels tell a tile where the flash is.
+            "scenes": {"natural_fraction": 0.3, "placement": {"centre_probability": 1.0}},
+            # Roughness shifted per sample in logit space (its fit of training materials' roughness
+            # did not carry over; session 11), and crop windows 0.25-2x the crop side, so relief
+            # 4-8x wider than the training materials' is seen (session 14).
+            "augment": {"roughness_shift": [-1.0, 1.0], "scale_range": [0.25, 2.0]},
             "num_workers": 1,
         },
         # Validation runs the generator the way capture runs the exported model: tiled at the
@@ -364,7 +376,7 @@ def apply_overrides(config: Mapping[str, Any], overrides: Iterable[str]) -> dict
 
 _LIGHTINGS = ("flash", "natural")
 _CHOICES = {
-    "precision": ("bf16", "fp32"),
+    "precision": ("auto", "bf16", "fp32"),
     "loss.gan": ("standard", "lsgan"),
     "schedule.type": ("constant", "cosine", "step"),
     "discriminator.name": ("patch", "image"),

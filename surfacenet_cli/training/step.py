@@ -37,16 +37,49 @@ from .networks.generator import with_light
 from .seeding import derive_seed, step_generator
 from .stream import Batch
 
-__all__ = ["GanStep", "lr_factor", "precision_ctx", "TIMED_PARTS"]
+__all__ = ["GanStep", "lr_factor", "native_bf16", "precision_ctx", "PRECISIONS", "resolve_precision", "TIMED_PARTS"]
 
 # The parts :meth:`GanStep.train_step` times, in the order they run (d_update, adv_g only while
 # the adversarial term is active; render_loss only with loss.rendering_weight > 0).
 TIMED_PARTS = ("forward_g", "d_update", "sup_loss", "render_loss", "adv_g", "backward_g", "optim_g", "ema")
 
 
+PRECISIONS = ("auto", "bf16", "fp32")
+
+
+def native_bf16(device: torch.device) -> bool:
+    """Whether ``device`` computes bfloat16 matrix products in hardware: a CUDA GPU that supports
+    bf16, or a CPU with AMX or AVX-512 BF16. Elsewhere oneDNN emulates bf16, and a bf16 autocast
+    step is slower than fp32 (measured: 15x on a 2-core AVX2 EPYC, compact generator at 128²)."""
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    if device.type != "cpu":
+        return False
+    checks = [getattr(torch.cpu, name, None) for name in ("_is_amx_tile_supported", "_is_avx512_bf16_supported")]
+    if all(check is not None for check in checks):
+        return any(check() for check in checks)
+    try:  # a torch without those probes: the CPU's own flags (Linux)
+        flags = Path("/proc/cpuinfo").read_text().split()
+    except OSError:
+        return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
+def resolve_precision(precision: str, device: torch.device) -> str:
+    """``"bf16"`` or ``"fp32"`` for a config's ``precision``: ``"auto"`` is bf16 autocast where
+    :func:`native_bf16` holds and fp32 elsewhere; the others are taken as they are."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"unknown precision {precision!r}; valid: {', '.join(PRECISIONS)}")
+    if precision == "auto":
+        return "bf16" if native_bf16(device) else "fp32"
+    return precision
+
+
 def precision_ctx(device: torch.device, precision: str):
-    """Autocast to bfloat16 for ``precision == "bf16"``, a no-op context otherwise."""
-    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16")
+    """Autocast to bfloat16 where ``precision`` resolves to bf16 (:func:`resolve_precision`), a
+    no-op context otherwise."""
+    return torch.autocast(device.type, dtype=torch.bfloat16,
+                          enabled=resolve_precision(precision, device) == "bf16")
 
 
 def _set_requires_grad(module: nn.Module, flag: bool) -> None:
@@ -145,7 +178,7 @@ class GanStep:
         self.device = device
         self.dist = dist
         self.seed = int(config["seed"])
-        self.precision = config["precision"]
+        self.precision = resolve_precision(config["precision"], device)
         self.loss = config["loss"]
         self.adversarial = bool(self.loss["adversarial"])
         self.last_checkpoint = last_checkpoint

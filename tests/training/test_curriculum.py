@@ -111,7 +111,9 @@ def test_channels_last_networks_compute_what_contiguous_ones_do(tmp_path):
     torch.testing.assert_close(pred1, pred0, rtol=1e-4, atol=1e-4)  # fp32 summation order
     assert losses1 == pytest.approx(losses0, rel=1e-4)
     for g0, g1 in zip(grads0, grads1, strict=True):
-        torch.testing.assert_close(g1.contiguous(), g0, rtol=1e-3, atol=1e-5)
+        # Summation order differs between the layouts (and between CPUs' kernels): elements near
+        # zero get an absolute tolerance scaled to the tensor's gradients.
+        torch.testing.assert_close(g1.contiguous(), g0, rtol=1e-3, atol=max(1e-5, 1e-3 * float(g0.abs().max())))
 
 
 def test_gpu_preset_is_the_cpu_recipe_on_cuda_and_its_checkpoints_resume_on_the_cpu(tmp_path):

@@ -8,7 +8,6 @@ set's 2:1 ratio); nothing here reads ../shared.
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 
@@ -63,13 +62,6 @@ def config(root: Path, **des19) -> dict:
     return tc.merge(tc.preset("tiny-test"), {"crop_size": CROP, "data": data})
 
 
-def digest(*tensors: torch.Tensor) -> str:
-    h = hashlib.sha256()
-    for t in tensors:
-        h.update(t.contiguous().numpy().tobytes())
-    return h.hexdigest()[:16]
-
-
 def stream(root: Path, **des19):
     from surfacenet_cli.training.stream import DataStream
 
@@ -85,13 +77,28 @@ def data(tmp_path_factory) -> tuple[Path, dict[str, np.ndarray]]:
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
-# Batches of `config(root)` (options absent) recorded on main before the options existed:
-# step -> (sha256 prefix of svbrdf, of image, names).
+def stats(t: torch.Tensor) -> list[tuple[float, float]]:
+    """Per item: the float64 sum, and the sum weighted by a ramp over the pixels (which also
+    catches moved pixels). Unlike a hash of the bytes they survive the last-bit differences
+    between CPUs' vector code (AVX-512 and AVX2 builds of the same kernels)."""
+    t = t.double()
+    ramp = torch.linspace(0, 1, t.shape[-2] * t.shape[-1], dtype=torch.float64).view(t.shape[-2], t.shape[-1])
+    return list(zip(t.sum(dim=(1, 2, 3)).tolist(), (t * ramp).sum(dim=(1, 2, 3)).tolist(), strict=True))
+
+
+# Batches of `config(root)` (options absent) from the code before the options existed (0f68c9f^,
+# run with this file's `make_des19` data): step -> (names, svbrdf stats, image stats).
 BEFORE = {
-    0: ("1d93fa2940242c1b", "fe755ee772251a68",
-        ["a0", "a2", "a2", "procedural_1844919046", "procedural_973955810", "procedural_973955810", "a0", "a1"]),
-    7: ("6afc24f79674cad7", "46610757f1e381b4",
-        ["procedural_146568846", "a1", "a1", "a0", "a2", "a2", "a0", "a1"]),
+    0: (["a0", "a2", "a2", "procedural_1844919046", "procedural_973955810", "procedural_973955810", "a0", "a1"],
+        [(1137.43632, 565.01813), (1150.5793, 570.59431), (1140.16257, 573.16502), (516.47728, 258.6604),
+         (391.86684, 194.52393), (394.91227, 194.6681), (1147.25436, 569.95045), (1137.20005, 562.91551)],
+        [(467.60001, 237.81249), (443.26276, 210.67382), (264.71373, 154.4679), (319.83922, 178.72213),
+         (180.52942, 82.78335), (165.60393, 93.90904), (349.02746, 162.22904), (394.63138, 205.6404)]),
+    7: (["procedural_146568846", "a1", "a1", "a0", "a2", "a2", "a0", "a1"],
+        [(640.94924, 323.97618), (1136.77496, 570.60194), (1141.28402, 571.21174), (1152.32946, 572.73876),
+         (1149.88867, 577.42588), (1152.82941, 579.63018), (1144.57157, 572.22625), (1139.98415, 571.98098)],
+        [(601.0706, 303.0458), (421.81962, 203.68148), (464.55295, 224.18246), (407.50981, 201.40962),
+         (410.09413, 208.50773), (313.94118, 165.52219), (360.54119, 177.15724), (212.26275, 115.62216)]),
 }
 
 
@@ -99,13 +106,14 @@ def test_options_off_give_the_batches_of_before(data):
     root, _ = data
     for options in ({}, {"authors_share": 0.0, "stored_photo_share": 0.0, "roughness_offset": None}):
         s = stream(root, **options)
-        for step, (maps_hash, image_hash, names) in BEFORE.items():
+        for step, (names, maps_stats, image_stats) in BEFORE.items():
             part = s.materials(step, 8, 0)
             assert set(part) == {"step", "svbrdf", "real", "names"}  # nothing new travels to the device
             batch = s.finish(part)
             assert batch.names == names
-            assert digest(batch.svbrdf) == maps_hash
-            assert digest(batch.image) == image_hash
+            # 5 decimals recorded; a changed draw moves these sums by far more.
+            assert np.allclose(stats(batch.svbrdf), maps_stats, rtol=0, atol=2e-5)
+            assert np.allclose(stats(batch.image), image_stats, rtol=0, atol=2e-5)
 
 
 def test_shares_are_honoured_within_binomial_tolerance(data):

@@ -17,6 +17,7 @@ from surfacenet_cli.training.networks import (  # noqa: E402
     count_parameters,
 )
 from surfacenet_cli.training.networks.backbone import ResNet, load_torchvision_weights  # noqa: E402
+from surfacenet_cli.training.step import native_bf16  # noqa: E402
 
 SIZES = [(256, 256), (320, 256), (264, 264)]
 
@@ -59,10 +60,11 @@ def test_big_configs_small_input(name):
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["paper", "resnet50"])
 def test_big_configs_shapes_ranges(name):
-    # bf16 autocast keeps this to seconds on CPU; the heads still run in float32.
+    # bf16 autocast keeps this to seconds on a CPU with native bf16 (the heads still run in
+    # float32); elsewhere emulated bf16 is many times slower than fp32.
     gen = build_generator(name).eval()
     for size in SIZES:
-        _check_maps(_forward(gen, *size, bf16=True), 1, *size)
+        _check_maps(_forward(gen, *size, bf16=native_bf16(torch.device("cpu"))), 1, *size)
 
 
 def test_train_mode_output_and_gradients_reach_every_parameter():

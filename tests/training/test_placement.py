@@ -46,6 +46,8 @@ def ks_uniform(samples: torch.Tensor) -> float:
 
 def test_without_placement_the_scenes_and_photos_are_those_drawn_before_placement_existed():
     # Recorded at commit 4791bc1 (before TilePlacement): scenes, and the generator's next draw.
+    # The draws are exact; values computed from them (exp, products) may differ in the last bit
+    # between CPUs' vector code (AVX-512 vs AVX2), hence rtol 1e-6 on those.
     g = torch.Generator().manual_seed(11)
     s = R.sample_scenes(4, generator=g, natural_fraction=0.5, placement=None)
     torch.testing.assert_close(s.camera, torch.tensor([
@@ -60,7 +62,7 @@ def test_without_placement_the_scenes_and_photos_are_those_drawn_before_placemen
         [0.3801572322845459, 1.307081937789917, 1.8895578384399414]]), rtol=0, atol=0)
     torch.testing.assert_close(s.light_intensity[:, 0, 0],
                                torch.tensor([12.698624610900879, 0.0, 1.2535228729248047, 3.227951765060425]),
-                               rtol=0, atol=0)
+                               rtol=1e-6, atol=0)
     assert float(torch.rand(1, generator=g)) == 0.24363231658935547
 
     g = torch.Generator().manual_seed(3)
@@ -287,14 +289,16 @@ def test_the_trainer_passes_placement_from_data_scenes():
         _render_inputs(maps, torch.Generator().manual_seed(9), {"placement": {"k_max": 8}})
 
 
-def test_one_placement_field_is_set_over_the_presets_empty_placement():
+def test_one_placement_field_is_set_over_the_presets_placement():
     from surfacenet_cli.training import config as tc
 
     base = tc.load_config(None, preset_name="compact-cpu")
-    assert base["data"]["scenes"]["placement"] == {}
-    config = tc.validate(tc.apply_overrides(base, ["data.scenes.placement.centre_probability=1.0"]))
-    assert config["data"]["scenes"]["placement"] == {"centre_probability": 1.0}
-    assert R.TilePlacement.coerce(config["data"]["scenes"]["placement"]) == R.TilePlacement(centre_probability=1.0)
+    assert base["data"]["scenes"]["placement"] == {"centre_probability": 1.0}
+    config = tc.validate(tc.apply_overrides(base, ["data.scenes.placement.centre_probability=0.35",
+                                                   "data.scenes.placement.scale_range=[1, 8]"]))
+    assert config["data"]["scenes"]["placement"] == {"centre_probability": 0.35, "scale_range": [1, 8]}
+    assert (R.TilePlacement.coerce(config["data"]["scenes"]["placement"])
+            == R.TilePlacement(centre_probability=0.35, scale_range=(1.0, 8.0)))
     # The free-form dict takes any key; the placement itself names the bad one.
     typo = tc.apply_overrides(base, ["data.scenes.placement.centre=1.0"])
     with pytest.raises(InputError, match="unknown placement key.*'centre'"):

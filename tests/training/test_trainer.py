@@ -22,6 +22,7 @@ import torch
 
 from surfacenet_cli.errors import InputError, ModelError
 from surfacenet_cli.training import config as tc
+from surfacenet_cli.training import step as ts
 from surfacenet_cli.training.checkpoint import load_checkpoint, save_checkpoint, slim_checkpoint
 from surfacenet_cli.training.seeding import derive_seed
 from surfacenet_cli.training.step import lr_factor
@@ -344,7 +345,8 @@ def test_init_from_a_checkpoint_without_encoder_skips(tmp_path):
 
     config = tc.load_config(preset_name="compact-cpu", overrides=["generator.encoder_skips=true"])
     assert generator_config(config["generator"]).encoder_skips
-    assert config["generator"] == {"name": "compact", "aspp_image_pooling": False, "encoder_skips": True}
+    assert config["generator"] == {"name": "compact", "aspp_image_pooling": False, "light_channels": 3,
+                                   "encoder_skips": True}
 
     torch.manual_seed(8)
     plain = tiny()["generator"]
@@ -438,6 +440,48 @@ def test_validation_tiled_at_the_trained_crop_scores_the_tiled_maps(tmp_path):
 
 
 # ------------------------------------------------------------------------------ configs
+
+
+@pytest.mark.parametrize(("amx", "avx512_bf16", "expected"), [
+    (False, False, "fp32"), (True, False, "bf16"), (False, True, "bf16"), (True, True, "bf16")])
+def test_auto_precision_is_bf16_only_on_cpus_with_native_bf16(monkeypatch, amx, avx512_bf16, expected):
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: amx, raising=False)
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: avx512_bf16, raising=False)
+    cpu = torch.device("cpu")
+    assert ts.resolve_precision("auto", cpu) == expected
+    # Explicit choices are kept whatever the CPU has.
+    assert ts.resolve_precision("bf16", cpu) == "bf16"
+    assert ts.resolve_precision("fp32", cpu) == "fp32"
+    # The autocast context follows the resolution.
+    with ts.precision_ctx(cpu, "auto"):
+        assert torch.is_autocast_enabled("cpu") == (expected == "bf16")
+    with pytest.raises(ValueError, match="unknown precision 'fp16'"):
+        ts.resolve_precision("fp16", cpu)
+
+
+def test_auto_precision_reads_the_cpu_flags_without_torch_probes(monkeypatch, tmp_path):
+    monkeypatch.delattr(torch.cpu, "_is_amx_tile_supported", raising=False)
+    monkeypatch.delattr(torch.cpu, "_is_avx512_bf16_supported", raising=False)
+    info = tmp_path / "cpuinfo"
+    real_path = ts.Path
+    monkeypatch.setattr(ts, "Path", lambda p: info if p == "/proc/cpuinfo" else real_path(p))
+    info.write_text("flags : fpu sse avx2 fma\n")
+    assert ts.resolve_precision("auto", torch.device("cpu")) == "fp32"
+    info.write_text("flags : fpu avx2 avx512f amx_bf16 amx_tile\n")
+    assert ts.resolve_precision("auto", torch.device("cpu")) == "bf16"
+
+
+def test_trainer_resolves_auto_precision_and_keeps_auto_in_the_config(tmp_path, monkeypatch):
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False, raising=False)
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False, raising=False)
+    config = tc.load_config(preset_name="tiny-test", overrides=["precision=\"auto\"", "steps=2"])
+    trainer = Trainer(config, tmp_path / "run")
+    try:
+        assert trainer.precision == "fp32" and trainer.gan.precision == "fp32"
+        trainer.run()
+    finally:
+        trainer.close()
+    assert load_checkpoint(tmp_path / "run" / "last.pt")["config"]["precision"] == "auto"
 
 
 def test_presets_resolve_and_match_the_config_files():

@@ -99,13 +99,14 @@ def test_whole_image_prediction_is_the_plain_forward():
 
 
 def test_trained_tile_follows_the_crop_curriculum_and_the_export_overlap():
-    cfg = tc.preset("compact-cpu")  # 70 k steps: 96/128 to 0.7, 128/192 to 0.95, then 192/256
-    assert cfg["validation"]["tile"] == "trained"
+    cfg = tc.preset("compact-cpu")  # 84 k steps: 96/128 to 0.7, 128/192 to 0.95, then 192/256
+    assert cfg["steps"] == 84_000 and cfg["validation"]["tile"] == "trained"
     assert validation_tiles(cfg, 0) == (128, 32)
-    assert validation_tiles(cfg, 49_000) == (128, 32)
-    assert validation_tiles(cfg, 49_001) == (192, 64)
-    assert validation_tiles(cfg, 70_000) == (256, 64)
-    assert validation_tiles(tc.merge(cfg, {"validation": {"overlap": 16}}), 49_001) == (192, 16)
+    assert validation_tiles(cfg, 58_800) == (128, 32)
+    assert validation_tiles(cfg, 58_801) == (192, 64)
+    assert validation_tiles(cfg, 79_800) == (192, 64)
+    assert validation_tiles(cfg, 79_801) == (256, 64)
+    assert validation_tiles(tc.merge(cfg, {"validation": {"overlap": 16}}), 58_801) == (192, 16)
     assert validation_tiles(tc.preset("paper"), 10) == (0, 0)
     assert validation_tiles(tc.merge(tc.preset("paper"), {"validation": {"tile": 64}}), 10) == (64, 16)
     assert validation_tiles({"validation": {}}, 5) == (0, 0)  # a config from before validation.tile
