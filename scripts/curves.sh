@@ -59,16 +59,22 @@ candidate_args() {
   esac
 }
 
-# The long run's slim checkpoint, committed at the end of each session so that a machine without
-# runs/ resumes it (session 15 found runs/ gone and a 613 k-sample lineage with it).
+# The long run's slim checkpoint and its validation records, committed at the end of each session
+# (scripts/save_long_run.sh) so that a machine without runs/ resumes it and keeps its curve
+# (session 15 found runs/ gone and a 613 k-sample lineage with it).
 LONG_RUN=${LONG_RUN:-recipe-init}
 LONG_RUN_CHECKPOINT=${LONG_RUN_CHECKPOINT:-models/checkpoints/long-run.pt}
+LONG_RUN_VALIDATION=${LONG_RUN_CHECKPOINT%.pt}.validation.jsonl
 
 for name in "$@"; do
   out=runs/curves/$name
   args=$(candidate_args "$name") || exit 2
   if [ ! -f "$out/last.pt" ] && [ "$name" = "$LONG_RUN" ] && [ -f "$LONG_RUN_CHECKPOINT" ]; then
     echo "$(date -u +%H:%M:%S) $name: no $out/last.pt; resuming the committed $LONG_RUN_CHECKPOINT"
+    mkdir -p "$out"
+    if [ -f "$LONG_RUN_VALIDATION" ] && [ ! -f "$out/metrics.jsonl" ]; then
+      cp "$LONG_RUN_VALIDATION" "$out/metrics.jsonl"
+    fi
     # shellcheck disable=SC2206
     cmd=("$BIN/surfacenet" train --resume "$LONG_RUN_CHECKPOINT" -o "$out" -q ${RESUME_ARGS:-})
   elif [ -f "$out/last.pt" ]; then

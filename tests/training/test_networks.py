@@ -272,6 +272,42 @@ def test_drop_image_pooling_equals_a_zeroed_branch():
         drop_image_pooling(state, "aspp.0.", 3)
 
 
+@pytest.mark.parametrize("size", [(5, 7), (8, 8), (8, 9), (12, 5), (16, 16)], ids=str)
+def test_atrous_conv_skips_only_taps_that_read_padding(size):
+    """AtrousConv2d (rate 8) against nn.Conv2d with the same float64 weights: the same output
+    and gradients on maps smaller than, as large as, and larger than the rate."""
+    from surfacenet_cli.training.networks.aspp import AtrousConv2d
+
+    torch.manual_seed(3)
+    fast = AtrousConv2d(4, 5, 8, bias=True).double()
+    plain = torch.nn.Conv2d(4, 5, 3, padding=8, dilation=8, bias=True).double()
+    plain.load_state_dict(fast.state_dict())
+    x = torch.randn(2, 4, *size, dtype=torch.float64)
+    grad_out = torch.randn(2, 5, *size, dtype=torch.float64)
+    results = []
+    for conv in (fast, plain):
+        xi = x.clone().requires_grad_()
+        out = conv(xi)
+        out.backward(grad_out)
+        results.append((out.detach(), xi.grad, conv.weight.grad, conv.bias.grad))
+    for a, b in zip(*results, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+    outer = results[0][2].clone()
+    outer[..., 1, 1] = 0
+    # The outer taps learn only where they can reach the map.
+    assert (float(outer.abs().max()) == 0) == (max(size) <= 8)
+
+
+def test_compact_aspp_branches_are_atrous_convs_with_the_state_dict_names_of_before():
+    from surfacenet_cli.training.networks.aspp import AtrousConv2d
+
+    gen = build_generator({"name": "compact", "aspp_image_pooling": False})
+    atrous = [name for name, m in gen.named_modules() if isinstance(m, AtrousConv2d)]
+    assert atrous == ["aspp.0.convs.1.0", "aspp.0.convs.2.0", "aspp.0.convs.3.0"]
+    assert [gen.get_submodule(n).dilation[0] for n in atrous] == [12, 24, 36]
+    assert {f"{n}.weight" for n in atrous} <= set(gen.state_dict())
+
+
 def test_zero_unreached_taps_changes_nothing_at_the_training_size():
     """At 24×24 features (192² crops) the rate-24 and rate-36 branches' outer taps only read
     padding: zeroing them leaves the output bit-identical there, changes it on a larger input,

@@ -14,6 +14,8 @@ A 3×3 atrous branch whose rate is at least the feature map's side never reads t
 eight outer taps: they always land in the zero padding, get no gradient and keep their random
 initial values. On a larger input (a bigger capture tile) they start reading features, as noise.
 :func:`zero_unreached_taps` sets them to zero, which changes nothing at the training size.
+:class:`AtrousConv2d` skips those taps' work on such maps (rates 24 and 36 on the 16² features of
+a 128² crop: a ninth of the branch's FLOPs, the same output and gradients).
 """
 
 from __future__ import annotations
@@ -21,18 +23,38 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["ASPP", "ASPPHead", "drop_image_pooling", "zero_unreached_taps"]
+__all__ = ["ASPP", "ASPPHead", "AtrousConv2d", "drop_image_pooling", "zero_unreached_taps"]
+
+
+class AtrousConv2d(nn.Conv2d):
+    """A 3×3 convolution with ``dilation = padding = rate`` (same-size output) that, on feature
+    maps whose sides are both at most ``rate``, computes only its centre tap.
+
+    There, each outer tap reads input ``rate`` pixels away from every output pixel, which is
+    always zero padding: the full convolution equals a 1×1 convolution with the centre tap, and
+    the outer taps' gradients are zero either way. Exported (ONNX) and traced graphs keep the full
+    convolution, since they must serve any size. Parameter names are ``nn.Conv2d``'s.
+    """
+
+    def __init__(self, in_ch: int, out_ch: int, rate: int, bias: bool = False) -> None:
+        super().__init__(in_ch, out_ch, 3, padding=rate, dilation=rate, bias=bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        rate = self.dilation[0]
+        exporting = torch.onnx.is_in_onnx_export() or torch.jit.is_tracing() or torch.compiler.is_compiling()
+        if not exporting and x.shape[-2] <= rate and x.shape[-1] <= rate:
+            return F.conv2d(x, self.weight[:, :, 1:2, 1:2], self.bias)
+        return super().forward(x)
 
 
 def _conv_bn_relu(in_ch: int, out_ch: int, kernel: int, dilation: int = 1) -> nn.Sequential:
     pad = dilation * (kernel // 2)
-    return nn.Sequential(
-        nn.Conv2d(in_ch, out_ch, kernel, padding=pad, dilation=dilation, bias=False),
-        nn.BatchNorm2d(out_ch),
-        nn.ReLU(inplace=True),
-    )
+    conv = (AtrousConv2d(in_ch, out_ch, dilation) if kernel == 3 and dilation > 1
+            else nn.Conv2d(in_ch, out_ch, kernel, padding=pad, dilation=dilation, bias=False))
+    return nn.Sequential(conv, nn.BatchNorm2d(out_ch), nn.ReLU(inplace=True))
 
 
 class _ImagePooling(nn.Module):
