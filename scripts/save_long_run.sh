@@ -3,7 +3,7 @@
 # (weights with the weight average folded in, step, schedule, data stream; no Adam moments) and
 # its validation records, replacing the previous session's files.
 #
-#   scripts/save_long_run.sh [RUN_DIR]        # default runs/curves/recipe-init
+#   scripts/save_long_run.sh [RUN_DIR]        # relative to the repository; default runs/curves/recipe-init
 #
 # A machine without runs/ then resumes it: `scripts/curves.sh SECONDS recipe-init`.
 set -euo pipefail

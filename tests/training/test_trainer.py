@@ -1071,3 +1071,31 @@ def test_light_channels_train_validate_export_and_capture(tmp_path):
         assert result.exit_code == 0, result.output
         record = json.loads(result.output.strip().splitlines()[-1])
         assert record["status"] == "ok" and "flash" in record
+
+
+def test_save_long_run_writes_a_resumable_slim_checkpoint_and_only_the_validation_records(tmp_path):
+    run = tmp_path / "run"
+    trainer = Trainer(tiny(steps=4), run)
+    try:
+        trainer.run(stop_at=2)
+    finally:
+        trainer.close()
+    # A run's metrics: step lines and validation records (tiny-test validates nothing itself).
+    lines = [json.dumps({"step": 1, "sup": 2.0}), json.dumps({"step": 2, "validation": {"flash": {}}}),
+             json.dumps({"step": 2, "sup": 1.5})]
+    (run / "metrics.jsonl").write_text("\n".join(lines) + "\n")
+    target = tmp_path / "checkpoints" / "long-run.pt"
+    target.parent.mkdir()
+    env = {**os.environ, "LONG_RUN_CHECKPOINT": str(target), "BIN": str(Path(sys.executable).parent)}
+    subprocess.run(["bash", str(REPO / "scripts" / "save_long_run.sh"), str(run)], check=True, env=env,
+                   capture_output=True, text=True)
+    slim = load_checkpoint(target)
+    assert slim["optimizers"] is None and slim["step"] == 2
+    records = (tmp_path / "checkpoints" / "long-run.validation.jsonl").read_text().splitlines()
+    assert [json.loads(r)["step"] for r in records] == [2] and "validation" in json.loads(records[0])
+    assert not list(target.parent.glob("*.tmp"))
+    resumed = Trainer(tiny(steps=4), tmp_path / "resumed", resume=target)
+    try:
+        assert resumed.step == 2
+    finally:
+        resumed.close()
