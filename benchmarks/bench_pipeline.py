@@ -58,11 +58,11 @@ def _worker(args: argparse.Namespace) -> int:
                  *args.set]
     config = load_config(preset_name=args.preset, overrides=overrides)
     total = int(config["steps"])
-    out: dict = {"preset": args.preset, "phases": [], "precision": str(config["precision"])}
+    out: dict = {"preset": args.preset, "phases": []}
     points = _sample_points(config, args.phases)
     with tempfile.TemporaryDirectory(prefix="bench-pipeline-") as tmp:
         trainer = Trainer(config, tmp)
-        out["precision"] = str(trainer.precision)  # "auto" resolved, where the code knows it
+        out["precision"] = str(trainer.precision)  # "auto" resolved, in code that knows it
         import inspect
 
         # Versions whose loop reports per-part timings (Trainer.run(profile=True)) are profiled.

@@ -50,10 +50,10 @@ candidate_args() {
     # 5 % of 80,000 steps) on the same data stream. It beat the control and is the long run since
     # (resumed with RESUME_ARGS="--set steps=84000"; docs/training-log.md, session 14).
     zoom-branch) echo "--fork ${FORK:-runs/curves/roughshift-branch/fork-point-76000.pt} --set steps=80000 --set data.augment.scale_range=[0.25,2]" ;;
-    # The long run's recipe from 0.2.1's weights in one run (light channels, every flash over the
-    # crop, the roughness shift, the zoom range, an 84,000-step cosine): session 15 found runs/
-    # gone with the zoom-branch lineage in it, and restarted from the committed checkpoint.
-    recipe-init) echo "--init-from $INIT --set steps=84000 --set generator.light_channels=3 --set data.scenes.placement.centre_probability=1.0 --set data.augment.roughness_shift=[-1,1] --set data.augment.scale_range=[0.25,2]" ;;
+    # The long run's recipe, now the compact-cpu preset (light channels, every flash over the crop,
+    # the roughness shift, the zoom range, an 84,000-step cosine), from 0.2.1's weights: session 15
+    # found runs/ gone with the zoom-branch lineage in it, and restarted it this way.
+    recipe-init) echo "--init-from $INIT" ;;
     *) echo "unknown candidate $1 (default-init, default-scratch, skips-init, lowlr-init, skips-scratch, light-branch, centred-branch, roughshift-branch, albedo-branch, zoom-branch, recipe-init)" >&2
        return 1 ;;
   esac

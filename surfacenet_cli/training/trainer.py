@@ -32,7 +32,7 @@ from torch import nn
 from . import distributed as ddp
 from .checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state, slim_checkpoint
 from .seeding import derive_seed
-from .step import GanStep, resolve_precision
+from .step import GanStep
 from .stream import Batch, DataStream, load_split
 from .validation import (
     build_validation_set,
@@ -107,11 +107,11 @@ class Trainer:
         self.device = ddp.resolve_device(device or self.config["device"], local_rank)
         self.dist = ddp.init_distributed(self.device)
         self.seed = int(self.config["seed"])
-        # "auto" is resolved for this machine; the config keeps it, so a resume elsewhere resolves again.
-        self.precision = resolve_precision(self.config["precision"], self.device)
 
         self.gan = GanStep(self.config, device=self.device, dist=self.dist, state=state, state_path=resume,
                            init_from=init_from, last_checkpoint=self.run_dir / "last.pt")
+        # "auto" resolved for this machine (GanStep's); the config keeps it, so a resume elsewhere resolves again.
+        self.precision = self.gan.precision
         self.step = 0
         self.best: float | None = None
         self.metrics: dict[str, Any] = {}
