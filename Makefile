@@ -70,8 +70,9 @@ train-gpu:
 bench-train: install
 	$(PY) benchmarks/bench_train.py --configs compact --modes auto --real --disc-base 32 --threads 2
 	# The real loop of the default preset beside 0.2.1's (its commit's code and preset), one run,
-	# each at this machine's fastest precision (bf16 only where the CPU has it natively).
-	$(PY) benchmarks/bench_pipeline.py --preset compact-cpu --baseline $(BASELINE):compact-cpu
+	# each at this machine's fastest precision (bf16 only where the CPU has it natively), in two
+	# alternating rounds (a shared machine drifts; each round's ratio is printed).
+	$(PY) benchmarks/bench_pipeline.py --preset compact-cpu --baseline $(BASELINE):compact-cpu --rounds 2
 
 fidelity: install
 	$(BIN)/surfacenet fidelity --data $(DATA)/des19

@@ -21,6 +21,11 @@ in-process (hidden behind the step when loader workers prepare it).
 
     python benchmarks/bench_pipeline.py --preset compact-cpu --baseline 4791bc1:compact-cpu
 
+Rounds: ``--rounds N`` runs the recipes N times in alternation (baseline, recipes, baseline, ...).
+On a shared machine whose speed drifts over minutes (a 2-core cloud VM measured 5.4x one hour and
+3.6x two hours later), each round's ratio compares neighbouring runs; the table pools the rounds,
+and the ratio of each round is printed below it, so the spread is measured too.
+
 Precision: every recipe runs at the one this machine computes fastest. A baseline whose preset
 asks for bf16 runs in fp32 on a CPU without native bf16 (no AMX or AVX-512 BF16), where oneDNN
 emulates it at many times the cost (15x a generator step on a 2-core AVX2 EPYC): a ratio against
@@ -202,6 +207,29 @@ def summarise(result: dict) -> dict:
             "data_cost": result.get("data_cost", {})}
 
 
+def merge_rounds(rounds: list[dict]) -> dict:
+    """One recipe's results of several rounds as one: their sample points pooled (each keeps its
+    weight, so every round counts alike), the first round's in-process data cost."""
+    merged = dict(rounds[0])
+    merged["phases"] = [phase for result in rounds for phase in result["phases"]]
+    return merged
+
+
+def round_ratios(rounds: dict[str, list[dict]], baseline_label: str) -> dict[str, list[tuple[float, float]]]:
+    """Per recipe, per round: ``(samples/h, crop Mpx/s)`` over the baseline's in the same round."""
+    out: dict[str, list[tuple[float, float]]] = {}
+    base = [summarise(r) for r in rounds[baseline_label]]
+    for label, results in rounds.items():
+        if label == baseline_label:
+            continue
+        out[label] = []
+        for b, result in zip(base, results, strict=True):
+            row = summarise(result)
+            out[label].append((row["samples"] / row["seconds"] / (b["samples"] / b["seconds"]),
+                               row["pixels"] / row["seconds"] / (b["pixels"] / b["seconds"])))
+    return out
+
+
 def report(results: list[dict], baseline_label: str | None) -> str:
     rows = {r["label"]: summarise(r) for r in results}
     base = rows.get(baseline_label) if baseline_label else None
@@ -249,6 +277,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="config override for every recipe (e.g. data.num_workers=0)")
     parser.add_argument("--variant", action="append", default=[], metavar="NAME:KEY=VALUE[;KEY=VALUE]",
                         help="the first preset with these overrides, as one more recipe (repeatable)")
+    parser.add_argument("--rounds", type=int, default=1,
+                        help="run the recipes this many times in alternation and pool them (see Rounds above)")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.phases != "curriculum":
@@ -256,26 +286,39 @@ def main(argv: list[str] | None = None) -> int:
     if args.worker:
         args.preset = args.preset[0]
         return _worker(args)
+    if args.rounds < 1:
+        parser.error("--rounds must be at least 1")
     presets = args.preset or ["compact-cpu"]
-    results = []
     baseline_label = None
     with tempfile.TemporaryDirectory(prefix="bench-pipeline-code-") as tmp:
+        recipes: list[tuple[str, Path, str, list[str]]] = []
         if args.baseline:
             rev, _, preset = args.baseline.partition(":")
             root = _extract(rev, Path(tmp))
             baseline_label = f"{preset} @ {rev}"
-            results.append(_run(baseline_label, root, preset or "compact-cpu", args, _fastest_precision(args)))
+            recipes.append((baseline_label, root, preset or "compact-cpu", _fastest_precision(args)))
         for preset in presets:
-            results.append(_run(f"{preset} @ this checkout", REPO, preset, args))
+            recipes.append((f"{preset} @ this checkout", REPO, preset, []))
         for variant in args.variant:
             name, _, sets = variant.partition(":")
-            results.append(_run(f"{presets[0]} + {name}", REPO, presets[0], args,
-                                [item for item in sets.split(";") if item]))
+            recipes.append((f"{presets[0]} + {name}", REPO, presets[0], [item for item in sets.split(";") if item]))
+        rounds: dict[str, list[dict]] = {label: [] for label, *_ in recipes}
+        for number in range(args.rounds):
+            if args.rounds > 1:
+                print(f"round {number + 1} of {args.rounds}", file=sys.stderr, flush=True)
+            for label, root, preset, extra in recipes:
+                rounds[label].append(_run(label, root, preset, args, extra))
+    results = [merge_rounds(rs) for rs in rounds.values()]
     where = ("the middle of each crop-curriculum phase, weighted by its length" if args.phases == "curriculum"
              else f"run fractions {', '.join(f'{f:g}' for f in args.phases)}")
     print(f"\nTraining loop throughput: {args.steps} timed steps after {args.warmup} warm-up at {where}; "
           "adversarial term on; validation and checkpoints off.\n")
     print(report(results, baseline_label))
+    if baseline_label and args.rounds > 1:
+        print(f"\nRatios to {baseline_label} per round (samples/h, crop Mpx/s):\n")
+        for label, ratios in round_ratios(rounds, baseline_label).items():
+            listed = ", ".join(f"{a:.2f}x / {b:.2f}x" for a, b in ratios)
+            print(f"- {label}: {listed}")
     return 0
 
 

@@ -14,7 +14,9 @@ import click
 
 from . import import_training
 
-_LIGHTING_CHOICES = ("flash", "natural", "both")
+_LIGHTING_CHOICES = ("flash", "natural", "phone", "both", "all")
+#: What --lighting both / all evaluate (one table each).
+_LIGHTING_SETS = {"both": ("flash", "natural"), "all": ("flash", "natural", "phone")}
 
 
 def _finite_or_none(value):
@@ -53,7 +55,9 @@ def _write_json_atomically(path: Path, doc: dict) -> None:
 @click.option("--predictions", "predictions", type=click.Path(file_okay=False, path_type=Path),
               help="Instead of running a model: a folder of predicted maps {name}_{map}.{ext} (capture's output).")
 @click.option("--lighting", type=click.Choice(_LIGHTING_CHOICES), default="flash", show_default=True,
-              help="Photos of rendered materials: flash, natural light, or both (two tables).")
+              help="Photos of rendered materials: flash, natural light, phone (the material laid out 4x4 "
+                   "and shot whole by a phone: most tiles far from the flash), both (flash and natural) "
+                   "or all three (one table each).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the rendered photos.")
 @click.option("--size", type=click.IntRange(min=16), default=256, show_default=True,
               help="Side of rendered samples (materials are centre-cropped square and resampled).")
@@ -69,7 +73,7 @@ def _write_json_atomically(path: Path, doc: dict) -> None:
                    "<= 0.6x, normal correlation >= 0.5; natural: every map <= 0.7x, rendering <= 0.5x); "
                    "exit 1 if one fails.")
 @click.option("--save-inputs", "save_inputs", type=click.Path(file_okay=False, path_type=Path),
-              help="Also write each sample's input photo as {name}.png here (in {lighting}/ with --lighting both), "
+              help="Also write each sample's input photo as {name}.png here (in {lighting}/ with --lighting both or all), "
                    "to run capture on them and compare with --predictions. Without --model or --predictions, "
                    "only writes the photos.")
 @click.option("--json-out", "json_out", type=click.Path(dir_okay=False, path_type=Path),
@@ -110,7 +114,7 @@ def evaluate(data, split, subset, inputs, model, predictions, lighting, seed, si
             source = {"predictions": str(predictions)}
 
             def predict(sample):
-                # With --lighting both, {predictions}/{lighting}/ (as --save-inputs lays them out) wins.
+                # With --lighting both or all, {predictions}/{lighting}/ (as --save-inputs lays them out) wins.
                 folder = predictions / sample.lighting
                 folder = folder if folder.is_dir() else predictions
                 return E.load_predictions(folder, sample.name, sample.photo.shape[:2])
@@ -126,7 +130,7 @@ def evaluate(data, split, subset, inputs, model, predictions, lighting, seed, si
             def predict(sample):
                 return E.predict_maps(generator, sample.photo, tile=tile, overlap=overlap, flips=int(flips))
 
-        lightings = ("flash", "natural") if lighting == "both" else (lighting,)
+        lightings = _LIGHTING_SETS.get(lighting, (lighting,))
         reports = []
         for light in lightings:
             samples = E.build_eval_set(data, split=split, subset=subset, lighting=light, seed=seed, size=size,

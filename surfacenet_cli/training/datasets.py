@@ -55,6 +55,7 @@ __all__ = [
     "lift_roughness",
     "augment",
     "render_inputs",
+    "render_phone_photos",
     "metered_highlight_gain",
     "metering_samples",
     "METERING_STRIDE",
@@ -404,6 +405,53 @@ def render_inputs(
         settings.update(exposure=params.exposure * gain, clip_budget=None)
     out = _render.to_photo(radiance, generator=noise_generator, **settings)
     return (out, scenes) if return_scenes else out
+
+
+def render_phone_photos(
+    svbrdf: torch.Tensor,
+    *,
+    generator: torch.Generator | None = None,
+    spread=None,
+    placement: _render.TilePlacement | None = None,
+    **photo_options,
+) -> torch.Tensor:
+    """Whole phone photos of a batch of materials: what ``surfacenet capture`` is given for a
+    large surface, most of whose tiles never contain the flash's highlight.
+
+    The phone is the one of tile-faithful training (:class:`render.TilePlacement`): camera above
+    the photo's centre, the flash beside the lens (``placement.height_ratio``), a field of view
+    across the photo drawn in ``placement.fov_range_deg``, the fitted spread's flash offsets and
+    irradiance below the flash. The maps span the whole photo (lay a material out ``n × n`` for a
+    photo ``n`` times its side), and the camera effects (exposure, white balance, highlight
+    protection metered on the whole photo, noise, JPEG) are those of :func:`render_inputs`.
+
+    Args:
+        svbrdf: ``(B, 10, H, W)`` maps of the whole photo (any device; float32 rendering there).
+        generator: a CPU ``torch.Generator``; every draw comes from it.
+        spread: a :class:`render.FlashSpread` (default: the fitted one, ambient light included).
+        placement: the phone's geometry (default :class:`render.TilePlacement`'s); only its
+            ``fov_range_deg`` and ``height_ratio`` are used.
+        **photo_options: passed to :func:`render.sample_photo_params`.
+
+    Returns:
+        ``(B, 3, H, W)`` float32 sRGB photo in [0, 1].
+    """
+    if svbrdf.ndim != 4 or svbrdf.shape[1] != TOTAL_CHANNELS:
+        raise ValueError(f"svbrdf must be (B, {TOTAL_CHANNELS}, H, W), got {tuple(svbrdf.shape)}")
+    device, b = svbrdf.device, svbrdf.shape[0]
+    base = placement if placement is not None else _render.TilePlacement()
+    # Every item a tile of a larger photo (any k > 1 gives the phone's scene; the whole-photo
+    # scene, ``photo``, does not depend on k or on where the tile is).
+    phone = _render.TilePlacement(centre_probability=0.0, scale_range=(2.0, 2.0),
+                                  fov_range_deg=base.fov_range_deg, height_ratio=base.height_ratio)
+    kwargs = {} if spread is None else {"spread": spread}
+    scenes = _render.sample_tile_scenes(b, generator=generator, device=device, placement=phone, **kwargs)
+    radiance = _render.render(svbrdf, scenes.photo)
+    params = _render.sample_photo_params(b, generator=generator, device=device, **photo_options)
+    noise_seed = int(torch.randint(0, 2**62, (1,), generator=generator))
+    noise_generator = torch.Generator(device=device).manual_seed(noise_seed)
+    # The radiance is the whole photo's, so to_photo meters the highlight protection on it.
+    return _render.to_photo(radiance, generator=noise_generator, **params.as_kwargs())
 
 
 @functools.lru_cache(maxsize=16)

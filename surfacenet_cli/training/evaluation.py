@@ -10,7 +10,10 @@ des19 pairs            the first 256² tile of ``des19/input/NAME.png``: the dat
                        flash render of ``des19/gt/NAME.png`` (whose maps are resized to it)
 material folders /     rendered with our renderer (:func:`datasets.render_inputs`) under a
 4-tile strips          flash or natural light, with the camera effects of training (exposure,
-                       white balance, noise, JPEG), seeded per material name: deterministic
+                       white balance, noise, JPEG), seeded per material name: deterministic;
+                       ``phone`` lighting: the material laid out ``PHONE_LAYOUT²`` times and
+                       shot whole by a phone (:func:`datasets.render_phone_photos`), so most
+                       of capture's tiles are far from the flash, as in a large photo
 a split file           ``{"validation": {"des19": [...], "pbr": [...]}, ...}``: des19 names as
                        pairs (flash) or rendered (natural), pbr names rendered
 =====================  ====================================================================
@@ -54,12 +57,14 @@ from .materials import (
 
 __all__ = [
     "LIGHTINGS",
+    "PHONE_LAYOUT",
     "QUALITY_BARS",
     "EvalSample",
     "EvalReport",
     "BarResult",
     "read_split",
     "resize_maps",
+    "phone_layout",
     "render_photo",
     "samples_from_materials",
     "des19_pairs",
@@ -72,7 +77,13 @@ __all__ = [
     "format_table",
 ]
 
-LIGHTINGS: tuple[str, ...] = ("flash", "natural")
+LIGHTINGS: tuple[str, ...] = ("flash", "natural", "phone")
+
+#: ``phone`` lighting: the material is laid out this many times across and down, and the whole
+#: layout is one photo (1024² for 256² samples). Capture's 128-px tiles then see the flash from
+#: up to ~8 tile sides away, as tiles of a 1024² photo do; a tiled layout rather than a resampled
+#: one keeps the material's relief at its own scale.
+PHONE_LAYOUT = 4
 
 #: The 0.3.0 campaign's quality bars (issue 13), on the means over all materials: lighting ->
 #: ``(metric, kind, limit)``. ``ratio``: model ÷ baseline ≤ limit; ``min``: model ≥ limit
@@ -92,7 +103,7 @@ class EvalSample:
     Attributes:
         name: material name (also the stem of its prediction files).
         group: the data set it comes from (``des19``, ``pbr``, a folder name...).
-        lighting: ``flash`` or ``natural``.
+        lighting: ``flash``, ``natural`` or ``phone``.
         photo: ``(H, W, 3)`` float32 sRGB-encoded photo in [0, 1], the model's input.
         maps: ``{map: (H, W, C) float32}`` true maps in the conventions, same H, W.
         photo_source: where the photo comes from (``strip render``, ``authors' render``,
@@ -152,20 +163,31 @@ def _name_seed(seed: int, name: str, lighting: str) -> int:
     return (seed * 1_000_003 + zlib.crc32(f"{lighting}:{name}".encode())) % (2**62)
 
 
+def phone_layout(maps: Mapping[str, np.ndarray], times: int = PHONE_LAYOUT) -> dict[str, np.ndarray]:
+    """``{map: (H, W, C)}`` laid out ``times × times``: ``{map: (times·H, times·W, C)}`` (the
+    ``phone`` lighting's surface)."""
+    return {name: np.tile(np.asarray(v), (times, times, 1)) for name, v in maps.items()}
+
+
 def render_photo(maps: Mapping[str, np.ndarray], lighting: str, seed: int) -> np.ndarray:
     """A photo of a material under our renderer: ``(H, W, 3)`` float32 sRGB in [0, 1].
 
     ``flash``: a flash scene over the fitted spread; ``natural``: natural illumination; both with
-    the training camera effects (:func:`datasets.render_inputs`), drawn from ``seed``.
+    the training camera effects (:func:`datasets.render_inputs`). ``phone``: the whole of
+    ``maps`` shot by a phone (:func:`datasets.render_phone_photos`); pass the laid-out maps
+    (:func:`phone_layout`). All drawn from ``seed``.
     """
-    from .datasets import render_inputs
+    from .datasets import render_inputs, render_phone_photos
 
     if lighting not in LIGHTINGS:
         raise ValueError(f"unknown lighting {lighting!r}; valid: {', '.join(LIGHTINGS)}")
     svbrdf = torch.from_numpy(np.ascontiguousarray(np.moveaxis(stack_maps(maps), -1, 0)))[None]
+    generator = torch.Generator().manual_seed(seed)
     with torch.no_grad():
-        photo = render_inputs(svbrdf, generator=torch.Generator().manual_seed(seed),
-                              natural_fraction=1.0 if lighting == "natural" else 0.0)
+        if lighting == "phone":
+            photo = render_phone_photos(svbrdf, generator=generator)
+        else:
+            photo = render_inputs(svbrdf, generator=generator, natural_fraction=1.0 if lighting == "natural" else 0.0)
     return np.ascontiguousarray(np.moveaxis(photo[0].numpy(), 0, -1)).astype(np.float32)
 
 
@@ -182,7 +204,8 @@ def samples_from_materials(
 
     A material with a stored photo (a 5-tile strip's render) under ``flash`` lighting keeps
     it (and its own size); the others are centre-cropped square, resampled to ``size`` and
-    rendered (:func:`render_photo`).
+    rendered (:func:`render_photo`); under ``phone`` lighting that square is laid out
+    :data:`PHONE_LAYOUT` ``²`` times first (photo and truth ``PHONE_LAYOUT · size`` wide).
     """
     out = []
     for material in materials:
@@ -191,6 +214,8 @@ def samples_from_materials(
             out.append(EvalSample(material.name, group, lighting, material.image, maps, "stored render"))
             continue
         maps = _square(material.maps, size)
+        if lighting == "phone":
+            maps = phone_layout(maps)
         s = _name_seed(seed, material.name, lighting)
         out.append(EvalSample(material.name, group, lighting, render_photo(maps, lighting, s), maps,
                               f"rendered ({lighting}, seed {s})"))
@@ -219,8 +244,8 @@ def des19_pairs(
 ) -> list[EvalSample]:
     """des19 materials with the authors' flash renders as photos (``lighting="flash"``).
 
-    The true maps are resampled to the render's size (512² -> 256²). Under ``natural``
-    lighting, or for a material without an authors' render, the photo is ours
+    The true maps are resampled to the render's size (512² -> 256²). Under ``natural`` or
+    ``phone`` lighting, or for a material without an authors' render, the photo is ours
     (:func:`render_photo`) at ``size``.
     """
     gt_dir, input_dir = Path(gt_dir), Path(input_dir)
@@ -280,7 +305,7 @@ def build_eval_set(
             named in the split, as a folder of strips / material folders); without, a des19
             root (``gt/`` + ``input/``), a folder of strips or material folders, or one of them.
         split: a split file (path or parsed) whose ``subset`` lists the names to use.
-        lighting: ``flash`` or ``natural``.
+        lighting: ``flash``, ``natural`` or ``phone`` (see the module docstring).
         seed: seed of our renders.
         size: side of rendered samples (materials are centre-cropped square and resampled).
         inputs: a folder of photos named like the materials (des19 ``input/`` layout: the
@@ -530,10 +555,11 @@ class BarResult:
 
 
 def check_bars(report: EvalReport, *, group: str = "all") -> list[BarResult]:
-    """The quality bars (:data:`QUALITY_BARS`) on ``report``'s means of ``group``."""
+    """The quality bars (:data:`QUALITY_BARS`) on ``report``'s means of ``group`` (none for a
+    lighting without bars, such as ``phone``)."""
     entry = report.summary[group]
     return [BarResult(report.lighting, group, metric, kind, entry["ratio" if kind == "ratio" else "model"][metric], limit)
-            for metric, kind, limit in QUALITY_BARS[report.lighting]]
+            for metric, kind, limit in QUALITY_BARS.get(report.lighting, ())]
 
 
 def format_table(report: EvalReport) -> str:

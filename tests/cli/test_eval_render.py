@@ -301,3 +301,33 @@ def test_eval_flips_leave_an_equivariant_model_unchanged(tmp_path):
     for plain, averaged in zip(*docs, strict=True):
         for key, value in plain["model"].items():
             assert averaged["model"][key] == pytest.approx(value, abs=1e-5), key
+
+
+def test_eval_lighting_all_adds_whole_phone_photos_of_the_laid_out_materials(tmp_path):
+    strips = tmp_path / "strips"
+    # 4-tile strips (no stored photo): every lighting renders them with ours.
+    rng = np.random.default_rng(9)
+    strips.mkdir()
+    for name in ("p", "q"):
+        n = np.concatenate([rng.uniform(-0.3, 0.3, (32, 32, 2)), np.ones((32, 32, 1))], -1)
+        n /= np.linalg.norm(n, axis=-1, keepdims=True)
+        write_image(strips / f"{name}.png", np.concatenate(
+            [(n + 1) / 2, rng.uniform(0, 1, (32, 32, 3)), rng.uniform(0, 1, (32, 32, 3)),
+             rng.uniform(0.02, 0.2, (32, 32, 3))], axis=1))
+    model = constant_model(tmp_path / "tiny.onnx")
+    out = tmp_path / "e.json"
+    result = run(["eval", "--model", str(model), "--data", str(strips), "--size", "32", "--lighting", "all",
+                  "--json-out", str(out), "--no-msssim", "--bars", "-q"])
+    doc = json.loads(out.read_text())
+    flash, natural, phone = doc["results"]
+    assert (flash["lighting"], natural["lighting"], phone["lighting"]) == ("flash", "natural", "phone")
+    assert "phone lighting, all" in result.output
+    assert all(r["size"] == [128, 128] and r["photo_source"].startswith("rendered (phone")
+               for r in phone["samples"])
+    # The truth is the 32² material laid out 4 x 4, so a prediction that does not look at the photo
+    # (the baseline's flat normal, roughness 0.5, specular 0.04) has the RMSEs it has on one copy.
+    for mine, theirs in zip(phone["samples"], natural["samples"], strict=True):
+        for key in ("normal", "roughness", "specular"):
+            assert mine["baseline"][key] == pytest.approx(theirs["baseline"][key], rel=1e-5)
+    # Bars exist for flash and natural light only.
+    assert {b["lighting"] for b in doc["bars"]} == {"flash", "natural"}

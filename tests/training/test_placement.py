@@ -320,3 +320,52 @@ def test_highlight_gain_is_to_photos_and_its_sample_rank_is_interpolated():
     torch.testing.assert_close(R.highlight_gain(ramp, 0.05, sample=True), torch.tensor([1 / (1.96 - 0.05 * 0.01)]))
     # Fewer than one sample allowed above the level: the brightest.
     torch.testing.assert_close(R.highlight_gain(ramp, 1e-3, sample=True), torch.tensor([1 / 2.0]))
+
+
+# ------------------------------------------------------------------ whole phone photos (eval)
+
+
+def _corner_to_peak(photo: torch.Tensor, patch: int) -> float:
+    """Mean linear brightness of the 4 corner patches over that of the brightest patch."""
+    from surfacenet_cli.training.photo import srgb_to_linear
+
+    lin = srgb_to_linear(photo).mean(1, keepdim=True)
+    blocks = torch.nn.functional.avg_pool2d(lin, patch)[0, 0]
+    corners = (blocks[0, 0] + blocks[0, -1] + blocks[-1, 0] + blocks[-1, -1]) / 4
+    return float(corners / blocks.max())
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_phone_photo_of_a_flat_matte_surface_falls_off_as_a_point_flash_beside_the_lens(seed):
+    # Flat, matte (specular 0), dark enough not to clip; no ambient light, noise or JPEG. A point
+    # flash at the camera's height h above the centre lights a point d away with h / (h² + d²)^1.5
+    # of the centre's irradiance: at the corners d / h = sqrt(2) tan(fov / 2), and the phone's
+    # field of view across the photo is 55-72 deg, so the ratio lies in [0.339, 0.522] (float64
+    # below). The flash's lateral offset from the lens (std 0.05 photo units) moves the corners'
+    # mean only to second order: 0.02 of slack.
+    size = 128
+    svbrdf = torch.zeros(1, 10, size, size)
+    svbrdf[:, 0:3] = 0.05
+    svbrdf[:, 5] = 1.0
+    svbrdf[:, 6] = 1.0
+    spread = R.FlashSpread(ambient_probability=0.0, disc_probability=0.0)
+    photo = datasets.render_phone_photos(svbrdf, generator=torch.Generator().manual_seed(seed), spread=spread,
+                                         noise_std_range=(1e-6, 1e-6), jpeg_probability=0.0, clip_budget_range=None)
+    assert photo.shape == (1, 3, size, size) and float(photo.max()) < 1.0
+
+    def ratio(fov_deg: float) -> float:
+        t2 = 2 * math.tan(math.radians(fov_deg) / 2) ** 2
+        return (1 + t2) ** -1.5
+
+    lo, hi = ratio(72.0), ratio(55.0)
+    assert (round(lo, 3), round(hi, 3)) == (0.339, 0.522)
+    got = _corner_to_peak(photo, 8)
+    assert lo - 0.02 <= got <= hi + 0.02, got
+
+
+def test_phone_photos_are_deterministic_per_seed_and_differ_between_seeds():
+    svbrdf = torch.rand(1, 10, 32, 32, generator=torch.Generator().manual_seed(5))
+    a, b, c = (datasets.render_phone_photos(svbrdf, generator=torch.Generator().manual_seed(s)) for s in (3, 3, 4))
+    assert torch.equal(a, b) and not torch.equal(a, c)
+    with pytest.raises(ValueError, match="svbrdf must be"):
+        datasets.render_phone_photos(svbrdf[:, :9])
