@@ -42,7 +42,7 @@ def main() -> int:
 
     from surfacenet_cli.multiscale import parse_scales
     from surfacenet_cli.session import load_generator
-    from surfacenet_cli.training.evaluation import _name_seed, predict_maps, render_photo, resize_maps
+    from surfacenet_cli.training.evaluation import name_seed, predict_maps, render_photo, resize_maps
     from surfacenet_cli.training.materials import load_material
 
     generator = load_generator(args.model, threads=1)
@@ -60,7 +60,7 @@ def main() -> int:
             top, left = (h - side) // 2, (w - side) // 2
             crop = {k: v[top: top + side, left: left + side] for k, v in maps.items()}
             truth = resize_maps(crop, (args.size, args.size))
-            photo = render_photo(truth, "flash", _name_seed(0, name, "flash"))
+            photo = render_photo(truth, "flash", name_seed(0, name, "flash"))
             for scales in settings:
                 pred = predict_maps(generator, photo, scales=scales)
                 signal = normal_signal(pred["normal"], truth["normal"])

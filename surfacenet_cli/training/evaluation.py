@@ -64,6 +64,7 @@ __all__ = [
     "BarResult",
     "read_split",
     "resize_maps",
+    "name_seed",
     "phone_layout",
     "render_photo",
     "samples_from_materials",
@@ -158,8 +159,9 @@ def _square(maps: Mapping[str, np.ndarray], size: int | None) -> dict[str, np.nd
     return resize_maps(cropped, (size, size)) if size is not None else cropped
 
 
-def _name_seed(seed: int, name: str, lighting: str) -> int:
-    # crc32 of the name, so that adding materials to a set does not change the others' photos.
+def name_seed(seed: int, name: str, lighting: str) -> int:
+    """The seed of a material's rendered photo under ``lighting``: ``seed`` and the crc32 of
+    the name, so that adding materials to a set does not change the others' photos."""
     return (seed * 1_000_003 + zlib.crc32(f"{lighting}:{name}".encode())) % (2**62)
 
 
@@ -216,7 +218,7 @@ def samples_from_materials(
         maps = _square(material.maps, size)
         if lighting == "phone":
             maps = phone_layout(maps)
-        s = _name_seed(seed, material.name, lighting)
+        s = name_seed(seed, material.name, lighting)
         out.append(EvalSample(material.name, group, lighting, render_photo(maps, lighting, s), maps,
                               f"rendered ({lighting}, seed {s})"))
     return out
