@@ -78,7 +78,7 @@ fidelity: install
 	$(BIN)/surfacenet fidelity --data $(DATA)/des19
 
 eval: install
-	$(BIN)/surfacenet eval --model $(MODEL) --split configs/split.json --data $(DATA) --lighting both --bars --json-out eval.json
+	$(BIN)/surfacenet eval --model $(MODEL) --split configs/split.json --data $(DATA) --lighting all --bars --json-out eval.json
 
 # Blender as a Python module, apart from .venv: it pins numpy < 2, which the capture path's
 # OpenImageIO and colour-science do not accept.
