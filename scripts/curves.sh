@@ -56,7 +56,8 @@ candidate_args() {
     recipe-init) echo "--init-from $INIT" ;;
     # Issue 12 item 3 at equal budget: a fork of recipe-init at step 13,000 with a quarter of the
     # flash photos tiles of larger phone photos (centre_probability 0.75; the rest of the placement
-    # as TilePlacement's defaults), against recipe-init's own steps 13,000-16,000 (session 16).
+    # as TilePlacement's defaults), against recipe-init's own steps 13,000-16,000 (session 16):
+    # within noise on validation and on whole phone photos, so the preset stays at 1.0.
     tile-branch) echo "--fork ${FORK:-runs/curves/recipe-init/fork-point-13000.pt} --set data.scenes.placement.centre_probability=0.75" ;;
     *) echo "unknown candidate $1 (default-init, default-scratch, skips-init, lowlr-init, skips-scratch, light-branch, centred-branch, roughshift-branch, albedo-branch, zoom-branch, recipe-init, tile-branch)" >&2
        return 1 ;;
