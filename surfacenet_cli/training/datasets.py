@@ -341,6 +341,15 @@ def augment(
 METERING_STRIDE: int = 2
 
 
+def _camera(b: int, generator: torch.Generator | None, device: torch.device,
+            photo_options: dict) -> tuple[_render.PhotoParams, torch.Generator]:
+    """A batch's camera settings and its sensor-noise generator (on ``device``, seeded by one draw
+    from ``generator``), drawn in that order after the scenes."""
+    params = _render.sample_photo_params(b, generator=generator, device=device, **photo_options)
+    noise_seed = int(torch.randint(0, 2**62, (1,), generator=generator))
+    return params, torch.Generator(device=device).manual_seed(noise_seed)
+
+
 def render_inputs(
     svbrdf: torch.Tensor,
     *,
@@ -396,9 +405,7 @@ def render_inputs(
     radiance = _render.render(svbrdf, scenes.tile)
     if not photo:
         return (radiance.float(), scenes) if return_scenes else radiance.float()
-    params = _render.sample_photo_params(b, generator=generator, device=device, **photo_options)
-    noise_seed = int(torch.randint(0, 2**62, (1,), generator=generator))
-    noise_generator = torch.Generator(device=device).manual_seed(noise_seed)
+    params, noise_generator = _camera(b, generator, device, photo_options)
     settings = params.as_kwargs()
     if placement is not None and params.clip_budget is not None:
         gain = metered_highlight_gain(svbrdf, scenes, radiance, params)
@@ -447,9 +454,7 @@ def render_phone_photos(
     kwargs = {} if spread is None else {"spread": spread}
     scenes = _render.sample_tile_scenes(b, generator=generator, device=device, placement=phone, **kwargs)
     radiance = _render.render(svbrdf, scenes.photo)
-    params = _render.sample_photo_params(b, generator=generator, device=device, **photo_options)
-    noise_seed = int(torch.randint(0, 2**62, (1,), generator=generator))
-    noise_generator = torch.Generator(device=device).manual_seed(noise_seed)
+    params, noise_generator = _camera(b, generator, device, photo_options)
     # The radiance is the whole photo's, so to_photo meters the highlight protection on it.
     return _render.to_photo(radiance, generator=noise_generator, **params.as_kwargs())
 
