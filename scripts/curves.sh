@@ -50,14 +50,16 @@ candidate_args() {
     # 5 % of 80,000 steps) on the same data stream. It beat the control and is the long run since
     # (resumed with RESUME_ARGS="--set steps=84000"; docs/training-log.md, session 14).
     zoom-branch) echo "--fork ${FORK:-runs/curves/roughshift-branch/fork-point-76000.pt} --set steps=80000 --set data.augment.scale_range=[0.25,2]" ;;
-    # The long run's recipe, now the compact-cpu preset (light channels, every flash over the crop,
-    # the roughness shift, the zoom range, an 84,000-step cosine), from 0.2.1's weights: session 15
-    # found runs/ gone with the zoom-branch lineage in it, and restarted it this way.
-    recipe-init) echo "--init-from $INIT" ;;
+    # The long run's recipe of session 15 (light channels, every flash over the crop, the
+    # roughness shift, the zoom range, an 84,000-step cosine), from 0.2.1's weights: session 15
+    # found runs/ gone with the zoom-branch lineage in it, and restarted it this way. The long run
+    # until step 19,227 (session 17), when tile-branch replaced it.
+    recipe-init) echo "--init-from $INIT --set data.scenes.placement.centre_probability=1.0" ;;
     # Issue 12 item 3 at equal budget: a fork of recipe-init at step 13,000 with a quarter of the
     # flash photos tiles of larger phone photos (centre_probability 0.75; the rest of the placement
-    # as TilePlacement's defaults), against recipe-init's own steps 13,000-16,000 (session 16):
-    # within noise on validation and on whole phone photos, so the preset stays at 1.0.
+    # as TilePlacement's defaults), against recipe-init's own steps 13,000-19,227 (sessions 16-17):
+    # not worse on validation or on whole phone photos, so it is the compact-cpu preset and the
+    # long run since step 19,230.
     tile-branch) echo "--fork ${FORK:-runs/curves/recipe-init/fork-point-13000.pt} --set data.scenes.placement.centre_probability=0.75" ;;
     *) echo "unknown candidate $1 (default-init, default-scratch, skips-init, lowlr-init, skips-scratch, light-branch, centred-branch, roughshift-branch, albedo-branch, zoom-branch, recipe-init, tile-branch)" >&2
        return 1 ;;
@@ -67,7 +69,7 @@ candidate_args() {
 # The long run's slim checkpoint and its validation records, committed at the end of each session
 # (scripts/save_long_run.sh) so that a machine without runs/ resumes it and keeps its curve
 # (session 15 found runs/ gone and a 613 k-sample lineage with it).
-LONG_RUN=${LONG_RUN:-recipe-init}
+LONG_RUN=${LONG_RUN:-tile-branch}
 LONG_RUN_CHECKPOINT=${LONG_RUN_CHECKPOINT:-models/checkpoints/long-run.pt}
 LONG_RUN_VALIDATION=${LONG_RUN_CHECKPOINT%.pt}.validation.jsonl
 

@@ -271,12 +271,14 @@ PRESETS: dict[str, dict[str, Any]] = {
                 {"type": "deschaintre", "path": "des19/gt", "weight": 0.4, "split": "des19",
                  "authors_share": 0.5, "stored_photo_share": 0.3, "input_path": "des19/input"},
             ],
-            # Every flash photo in the paper's setting, the flash over the crop. Tiles of larger
-            # photos (scenes.TilePlacement, 65 % of flash photos at its defaults) made the model
-            # call white dielectrics metal (flash specular 0.096 against 0.048 centred), and the
-            # centred fork read off-centre tiles as well as its parent (session 10); the light
-            # channels tell a tile where the flash is.
-            "scenes": {"natural_fraction": 0.3, "placement": {"centre_probability": 1.0}},
+            # Three quarters of the flash photos in the paper's setting, the flash over the crop,
+            # a quarter tiles of a phone photo 1-10.7x the crop's side, as capture's tiles of a
+            # large photo are (scenes.TilePlacement). At its default 65 % of tiles the model called
+            # white dielectrics metal (flash specular 0.096 against 0.048 centred; session 10); a
+            # quarter was not worse than all-centred at equal budget on validation or on whole
+            # phone photos, over 6,000 steps (sessions 16-17). The light channels tell a tile
+            # where the flash is.
+            "scenes": {"natural_fraction": 0.3, "placement": {"centre_probability": 0.75}},
             # Roughness shifted per sample in logit space (its fit of training materials' roughness
             # did not carry over; session 11), and crop windows 0.25-2x the crop side, so relief
             # 4-8x wider than the training materials' is seen (session 14).

@@ -154,3 +154,20 @@ def test_largest_crop_bounds_every_side_drawn_so_far_and_is_reached():
         assert max(drawn[:n]) <= bound
         assert bound == (96 if n <= 10 else 128)  # step 10 (t = 0.5) is the second phase's first
     assert largest_crop((), 7, 20, default=160) == 160
+
+
+def test_the_default_preset_trains_on_two_crop_sizes_in_every_phase_up_to_its_crop_size():
+    # Issue 12: varying crop sizes, so that capture can be advised tiles larger than most crops.
+    preset = tc.preset("compact-cpu")
+    phases = parse_crop_schedule(preset["crop_schedule"], preset["crop_size"])
+    total = preset["steps"]
+    steps = range(0, total, 7)
+    drawn = [(s, crop_at(phases, s, total, seed=preset["seed"], default=preset["crop_size"])) for s in steps]
+    bounds = [0.0] + [spec["until"] for spec in preset["crop_schedule"]]
+    for spec, start, end in zip(preset["crop_schedule"], bounds[:-1], bounds[1:], strict=True):
+        in_phase = Counter(c for s, c in drawn if start * total <= s < end * total)
+        assert set(in_phase) == set(spec["sizes"]) and len(in_phase) == 2
+        # Equal weights: each size within 5 standard deviations of half the phase's draws.
+        n = sum(in_phase.values())
+        assert all(abs(count - n / 2) < 5 * math.sqrt(n / 4) for count in in_phase.values()), in_phase
+    assert max(c for _, c in drawn) == preset["crop_size"]

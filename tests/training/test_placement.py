@@ -88,9 +88,15 @@ def test_the_centre_share_is_exactly_the_scenes_without_placement():
 # ------------------------------------------------------------------------------ distribution
 
 
-def test_drawn_scales_and_positions_follow_the_stated_distribution():
+def _preset_placement() -> R.TilePlacement:
+    from surfacenet_cli.training import config as tc
+
+    return R.TilePlacement.coerce(tc.preset("compact-cpu")["data"]["scenes"]["placement"])
+
+
+@pytest.mark.parametrize("placement", [R.TilePlacement(), _preset_placement()], ids=["defaults", "compact-cpu"])
+def test_drawn_scales_and_positions_follow_the_stated_distribution(placement):
     n = 20000
-    placement = R.TilePlacement()  # defaults: 0.35, (1, 10.7)
     scale, offset = placement.sample(n, torch.Generator().manual_seed(0))
     centre = scale == 1
     p = placement.centre_probability
@@ -106,6 +112,16 @@ def test_drawn_scales_and_positions_follow_the_stated_distribution():
     u = (offset[~centre] / (k - 1)[:, None] + 1) / 2
     for axis in (0, 1):
         assert ks_uniform(u[:, axis]) < 1.95 / math.sqrt(k.numel())
+
+
+def test_the_default_preset_trains_on_tiles_of_large_photos_and_on_centred_crops():
+    # Issue 12: capture's tiles of a 2048² photo in 192-px tiles are k ≈ 10.7; a quarter of the
+    # preset's flash photos are such tiles, the rest the paper's centred setting.
+    placement = _preset_placement()
+    assert placement.centre_probability == 0.75
+    assert placement.scale_range[0] == 1.0 and placement.scale_range[1] >= 2048 / 192
+    scale, _ = placement.sample(4000, torch.Generator().manual_seed(3))
+    assert float((scale > 8).double().mean()) > 0.02  # far tiles, most never see the highlight
 
 
 def test_tile_scenes_put_the_phone_above_the_photo_centre():
@@ -293,7 +309,7 @@ def test_one_placement_field_is_set_over_the_presets_placement():
     from surfacenet_cli.training import config as tc
 
     base = tc.load_config(None, preset_name="compact-cpu")
-    assert base["data"]["scenes"]["placement"] == {"centre_probability": 1.0}
+    assert base["data"]["scenes"]["placement"] == {"centre_probability": 0.75}
     config = tc.validate(tc.apply_overrides(base, ["data.scenes.placement.centre_probability=0.35",
                                                    "data.scenes.placement.scale_range=[1, 8]"]))
     assert config["data"]["scenes"]["placement"] == {"centre_probability": 0.35, "scale_range": [1, 8]}
