@@ -35,8 +35,8 @@ from dataclasses import replace  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from surfacenet_cli.rendering import render as R  # noqa: E402
 from surfacenet_cli.training import datasets  # noqa: E402
-from surfacenet_cli.training import render as R  # noqa: E402
 from surfacenet_cli.training.materials import load_materials  # noqa: E402
 
 _SHOWN = ("Metal", "Wood", "tile", "gold", "marble", "Plaster", "Paper", "steel", "rock", "leather", "tiles", "brick")

@@ -12,10 +12,10 @@ import numpy as np
 import torch
 
 from surfacenet_cli.io import write_map
-from surfacenet_cli.training.photo import srgb_to_linear, to_photo
+from surfacenet_cli.rendering.photo import srgb_to_linear, to_photo
+from surfacenet_cli.rendering.render import render
+from surfacenet_cli.rendering.scenes import flash_scene
 from surfacenet_cli.training.procedural import generate_material, to_svbrdf_tensor
-from surfacenet_cli.training.render import render
-from surfacenet_cli.training.scenes import flash_scene
 
 #: name -> (family, seed, size, (height, width) crop, exposure)
 EXAMPLES = {

@@ -344,7 +344,7 @@ def _lobe(t2: np.ndarray, alpha: np.ndarray) -> np.ndarray:
     At a point seen at ``tan θ = r / h`` from a light at the camera, the half vector makes the
     angle θ with the normal, so ``D(θ) / D(0) = α⁴ (1 + t²)² / (α² + t²)²`` and the
     Smith-Schlick visibility gives ``1 / (cos θ (1 − k) + k)²`` with ``k = α / 2`` (the
-    renderer's model, see ``training/render.py``); ``t2 = tan² θ``.
+    renderer's model, see ``rendering/render.py``); ``t2 = tan² θ``.
     """
     a2 = alpha * alpha
     d = (a2 * (1 + t2) / (a2 + t2)) ** 2

@@ -41,7 +41,7 @@ from torch.utils.data import Dataset, IterableDataset, get_worker_info
 from ..colorspace import REC709_LUMA
 from ..conventions import CHANNEL_SLICES, TOTAL_CHANNELS
 from ..errors import DatasetError, SurfaceNetError
-from . import render as _render
+from ..rendering import render as _render
 from .materials import IMAGE_EXTENSIONS, MaterialSample, load_materials
 
 __all__ = [

@@ -7,7 +7,7 @@ intensity and, by default, a distant "ambient" light's direction and irradiance:
 show second highlights); everything else is the single global :class:`FidelityConvention` (how
 maps are decoded, the camera, the light model, the photo encoding). The mean RMSE over the images (8-bit values in [0, 1]) measures how close our renderer
 and conventions are to the authors'; the spread of the fitted lights is what training scenes are
-randomised over (:class:`surfacenet_cli.training.scenes.FlashSpread`).
+randomised over (:class:`surfacenet_cli.rendering.scenes.FlashSpread`).
 """
 
 from __future__ import annotations
@@ -22,9 +22,9 @@ import torch
 import torch.nn.functional as F
 
 from ..errors import DatasetError, ImageReadError
-from .photo import linear_to_srgb
-from .render import render
-from .scenes import FlashSpread, Scene, camera_distance
+from ..rendering.photo import linear_to_srgb
+from ..rendering.render import render
+from ..rendering.scenes import FlashSpread, Scene, camera_distance
 
 __all__ = [
     "FidelityConvention",

@@ -23,10 +23,10 @@ import torch
 import torch.nn.functional as F
 
 from ..conventions import CHANNEL_SLICES
+from ..rendering.photo import linear_to_srgb
+from ..rendering.render import render
+from ..rendering.scenes import Scene, camera_distance, flash_scene
 from .materials import downscale_maps
-from .photo import linear_to_srgb
-from .render import render
-from .scenes import Scene, camera_distance, flash_scene
 
 __all__ = ["FlashFit", "fit_flash", "trivial_maps", "downsample_maps"]
 

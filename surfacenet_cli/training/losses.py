@@ -319,11 +319,11 @@ def rendering_loss(pred: torch.Tensor, target: torch.Tensor, scenes: Sequence) -
 
     Shape:
         pred, target: ``(B, 10, H, W)`` in the conventions; each scene a
-        :class:`~surfacenet_cli.training.render.Scene` of batch B.
+        :class:`~surfacenet_cli.rendering.render.Scene` of batch B.
     Returns:
         float32 scalar (gradient reaches ``pred`` only).
     """
-    from .render import render
+    from ..rendering.render import render
 
     if pred.shape != target.shape or pred.ndim != 4 or pred.shape[1] != TOTAL_CHANNELS:
         raise ValueError(f"pred and target must both be (B, {TOTAL_CHANNELS}, H, W), got "

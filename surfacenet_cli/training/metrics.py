@@ -27,7 +27,7 @@ import torch
 from pytorch_msssim import ms_ssim
 
 from ..conventions import CHANNEL_SLICES, MAP_NAMES, TOTAL_CHANNELS
-from . import render as _render
+from ..rendering import render as _render
 
 __all__ = [
     "METRIC_NAMES",

@@ -23,7 +23,7 @@ from ..colorspace import linear_to_srgb
 from ..conventions import MAP_NAMES
 from ..errors import DatasetError, ImageWriteError
 from ..io import atomic_write
-from . import render as _render
+from ..rendering import render as _render
 from .evaluation import resize_maps
 from .materials import IMAGE_EXTENSIONS, MaterialSample, load_material, load_named_files, stack_maps
 

@@ -396,7 +396,7 @@ class GanStep:
         clock.lap("sup_loss")
         weight = float(cfg.get("rendering_weight", 0.0))
         if weight > 0:
-            from .scenes import relighting_scenes
+            from ..rendering.scenes import relighting_scenes
 
             # Its own stream per step and rank: resuming redraws the same scenes and window.
             g = step_generator(self.seed, step, self.dist.rank, "rendering-loss")

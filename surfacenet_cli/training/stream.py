@@ -318,7 +318,7 @@ class DataStream:
         self.scenes = dict(data.get("scenes", {}))
         #: the light-offset channels' settings (``data.light``), or None without them.
         self.light = dict(data.get("light") or {}) if int(config["generator"].get("light_channels", 0)) else None
-        from .scenes import TilePlacement
+        from ..rendering.scenes import TilePlacement
 
         TilePlacement.coerce(self.scenes.get("placement"))  # a bad placement fails here, not at step 1
 
@@ -581,8 +581,8 @@ def _render_inputs(svbrdf: torch.Tensor, g: torch.Generator, scenes: Mapping[str
     an ``unknown_share`` of them, which get zeros like the naturally lit items: capture finds no
     flash in some flash photos, and a generator must then still work from the photo alone.
     """
+    from ..rendering.scenes import light_offset_channels
     from .datasets import render_inputs
-    from .scenes import light_offset_channels
 
     options = dict(scenes)
     fraction = float(options.pop("natural_fraction", 0.0))

@@ -226,7 +226,7 @@ def snapshot_indices(count: int, items: int) -> list[int]:
 
 def _display(svbrdf: torch.Tensor) -> list[torch.Tensor]:
     """Maps -> displayable ``(3, H, W)`` tiles in [0, 1]: sRGB albedos, (n+1)/2 normals, grey roughness."""
-    from .render import linear_to_srgb
+    from ..rendering.render import linear_to_srgb
 
     d = svbrdf[CHANNEL_SLICES["diffuse"]]
     n = svbrdf[CHANNEL_SLICES["normal"]]

@@ -376,7 +376,7 @@ def test_folder_written_by_surfacenet_uses_its_declared_encoding(tmp_path):
 
 torch = pytest.importorskip("torch")
 datasets = pytest.importorskip("surfacenet_cli.training.datasets")
-render_mod = pytest.importorskip("surfacenet_cli.training.render")
+render_mod = pytest.importorskip("surfacenet_cli.rendering.render")
 
 GEOMETRIES = [
     datasets.Geometry(hflip=h, vflip=v, quarter_turns=k) for h in (False, True) for v in (False, True) for k in range(4)

@@ -7,10 +7,10 @@ import pytest
 import torch
 
 from surfacenet_cli.conventions import CHANNEL_SLICES
+from surfacenet_cli.rendering.render import render
+from surfacenet_cli.rendering.scenes import flash_scene
 from surfacenet_cli.training import flash_fit as ff
 from surfacenet_cli.training.procedural.material import generate_material, to_svbrdf_array
-from surfacenet_cli.training.render import render
-from surfacenet_cli.training.scenes import flash_scene
 
 
 def _photo(maps: np.ndarray, position: tuple[float, float, float], gain: tuple[float, float, float]) -> np.ndarray:

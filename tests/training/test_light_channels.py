@@ -8,7 +8,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from surfacenet_cli.light import FlashEstimate, light_channels  # noqa: E402
-from surfacenet_cli.training import scenes  # noqa: E402
+from surfacenet_cli.rendering import scenes  # noqa: E402
 from surfacenet_cli.training.seeding import step_generator  # noqa: E402
 from surfacenet_cli.training.stream import _render_inputs  # noqa: E402
 

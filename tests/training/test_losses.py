@@ -174,9 +174,9 @@ def test_unknown_map_weight_raises():
 
 
 def test_rendering_loss_zero_for_equal_maps_and_driven_by_normals():
+    from surfacenet_cli.rendering.render import render
+    from surfacenet_cli.rendering.scenes import relighting_scenes, sample_scenes
     from surfacenet_cli.training.losses import RENDER_LOG_EPS, rendering_loss
-    from surfacenet_cli.training.render import render
-    from surfacenet_cli.training.scenes import relighting_scenes, sample_scenes
 
     g = torch.Generator().manual_seed(0)
     target = _maps(2, 32, seed=5)

@@ -11,7 +11,8 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from surfacenet_cli.conventions import CHANNEL_SLICES, MAP_NAMES, MAPS  # noqa: E402
-from surfacenet_cli.training import metrics, render  # noqa: E402
+from surfacenet_cli.rendering import render  # noqa: E402
+from surfacenet_cli.training import metrics  # noqa: E402
 
 D, N, R, S = (CHANNEL_SLICES[m] for m in MAP_NAMES)
 

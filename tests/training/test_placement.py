@@ -13,8 +13,8 @@ import pytest
 import torch
 
 from surfacenet_cli.errors import InputError
+from surfacenet_cli.rendering import render as R
 from surfacenet_cli.training import datasets
-from surfacenet_cli.training import render as R
 from surfacenet_cli.training.stream import _render_inputs
 
 
@@ -343,7 +343,7 @@ def test_highlight_gain_is_to_photos_and_its_sample_rank_is_interpolated():
 
 def _corner_to_peak(photo: torch.Tensor, patch: int) -> float:
     """Mean linear brightness of the 4 corner patches over that of the brightest patch."""
-    from surfacenet_cli.training.photo import srgb_to_linear
+    from surfacenet_cli.rendering.photo import srgb_to_linear
 
     lin = srgb_to_linear(photo).mean(1, keepdim=True)
     blocks = torch.nn.functional.avg_pool2d(lin, patch)[0, 0]

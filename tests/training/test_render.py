@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from surfacenet_cli.training import render as R
+from surfacenet_cli.rendering import render as R
 
 
 @pytest.fixture
@@ -442,7 +442,7 @@ def test_jpeg_properties():
 
 
 def test_relighting_scenes_light_the_centre_like_the_flash_spread():
-    from surfacenet_cli.training.scenes import DEFAULT_FLASH_SPREAD, relighting_scenes
+    from surfacenet_cli.rendering.scenes import DEFAULT_FLASH_SPREAD, relighting_scenes
 
     g = torch.Generator().manual_seed(0)
     scenes = relighting_scenes(4000, generator=g)
@@ -458,7 +458,7 @@ def test_relighting_scenes_light_the_centre_like_the_flash_spread():
 
 
 def test_unit_vectors_match_f_normalize_in_float64():
-    from surfacenet_cli.training.render import _unit
+    from surfacenet_cli.rendering.render import _unit
 
     g = torch.Generator().manual_seed(3)
     x = torch.randn(2, 4, 3, 5, 5, generator=g, dtype=torch.float64)

@@ -145,7 +145,7 @@ def _flash_renders(materials: Sequence[Material], side: int) -> np.ndarray:
     """``(N, side, side, 3)`` sRGB flash photos of the materials by the training renderer."""
     import torch
 
-    from ..render import flash_scene, render, to_photo
+    from ...rendering.render import flash_scene, render, to_photo
 
     maps = []
     for m in materials:

@@ -10,7 +10,7 @@ BRDF (per pixel, per light; ``n`` normal, ``l`` to the light, ``v`` to the camer
 
 which is the Substance-style model of Deschaintre et al. (diffuse scaled by ``1 − F0``). Radiance
 is ``Σ_lights f · E · max(n·l, 0)`` with ``E = I / d² · cone`` for point lights and the given
-irradiance for directional ones (see :mod:`surfacenet_cli.training.scenes` for the geometry and
+irradiance for directional ones (see :mod:`surfacenet_cli.rendering.scenes` for the geometry and
 units: a white Lambertian at normal incidence under unit irradiance has radiance ``1/π``).
 
 Maps come in the conventions of :mod:`surfacenet_cli.conventions` (``(B, 10, H, W)``, linear,
