@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("surfacenet_cli.commands.train:train", "Train a generator (needs the [train] extra)."),
     "export": ("surfacenet_cli.commands.export:export", "Export a checkpoint to ONNX (needs [train])."),
     "fidelity": ("surfacenet_cli.commands.fidelity:fidelity", "Check the renderer against des19 renders."),
+    "view": ("surfacenet_cli.commands.view:view", "Write a material's preview page (offline HTML)."),
 }
 
 

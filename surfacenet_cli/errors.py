@@ -13,6 +13,7 @@ __all__ = [
     "ImageWriteError",
     "ModelError",
     "DatasetError",
+    "ToolMissingError",
 ]
 
 
@@ -38,3 +39,7 @@ class ModelError(SurfaceNetError):
 
 class DatasetError(SurfaceNetError):
     """A training/evaluation dataset has nothing usable or is malformed."""
+
+
+class ToolMissingError(SurfaceNetError):
+    """A tool or bundled file a command needs is not installed; the message says how to get it."""
