@@ -24,11 +24,12 @@ BLENDER_VENV ?= .venv-blender
 BPY_VERSION  ?= 5.0.1
 PHOTO  ?= examples/photos/painted_planks.png
 
-.PHONY: install demo test test-fast wheel bench bench-train train train-gpu lint fidelity eval synth clean blender-venv blender-check
+.PHONY: install demo test test-fast wheel bench bench-train train train-gpu lint fidelity eval synth clean blender-venv blender-check chromium
 
 install: $(STAMP)
 
-$(STAMP): setup.cfg pyproject.toml tools/gltf/package.json tools/gltf/package-lock.json
+$(STAMP): setup.cfg pyproject.toml tools/gltf/package.json tools/gltf/package-lock.json \
+		tools/viewer/package.json tools/viewer/package-lock.json tools/viewer/entry.js
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	# The CPU wheel of torch first, so that nothing below pulls a multi-GB CUDA build.
@@ -37,6 +38,10 @@ $(STAMP): setup.cfg pyproject.toml tools/gltf/package.json tools/gltf/package-lo
 	# The glTF validator of the material-file tests (they skip without node).
 	if command -v npm >/dev/null; then npm ci --prefix tools/gltf --no-audit --no-fund --silent; \
 	else echo "npm not found: the glTF validator tests will be skipped"; fi
+	# three.js for `surfacenet view`, bundled into tools/viewer/dist/three.iife.js (the page inlines it).
+	if command -v npm >/dev/null; then npm ci --prefix tools/viewer --no-audit --no-fund --silent && \
+		npm run --prefix tools/viewer --silent build; \
+	else echo "npm not found: surfacenet view and its tests need tools/viewer (npm ci; npm run build)"; fi
 	touch $(STAMP)
 
 demo: install
@@ -80,6 +85,13 @@ fidelity: install
 eval: install
 	$(BIN)/surfacenet eval --model $(MODEL) --split configs/split.json --data $(DATA) --lighting all --bars --json-out eval.json
 
+# Headless Chromium for the browser test of `surfacenet view` (Debian's package; needs root or
+# sudo). Without it that test is skipped and says so.
+chromium:
+	@if command -v chromium >/dev/null || [ -n "$$SURFACENET_CHROMIUM" ]; then echo "chromium: $$(command -v chromium || echo $$SURFACENET_CHROMIUM)"; \
+	elif [ "$$(id -u)" = 0 ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium; \
+	else sudo apt-get update -qq && sudo DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium; fi
+
 # Blender as a Python module, apart from .venv: it pins numpy < 2, which the capture path's
 # OpenImageIO and colour-science do not accept.
 blender-venv: $(BLENDER_VENV)/.installed
@@ -97,4 +109,5 @@ blender-check: install blender-venv
 	@echo "preview rendered to blender_out/"
 
 clean:
-	rm -rf $(VENV) $(BLENDER_VENV) demo_out blender_out .pytest_cache build dist *.egg-info tools/gltf/node_modules
+	rm -rf $(VENV) $(BLENDER_VENV) demo_out blender_out .pytest_cache build dist *.egg-info tools/gltf/node_modules \
+		tools/viewer/node_modules tools/viewer/dist
