@@ -7,6 +7,11 @@ model cards ``models/*.md`` into the package as ``surfacenet_cli/models/``, wher
 :func:`surfacenet_cli.session.default_model_path` looks first. ``models/checkpoints/`` (training
 state, torch) is not shipped. Editable installs copy nothing: they resolve the model from the
 checkout's ``models/``.
+
+The same step copies the three.js bundle of ``surfacenet view`` (``tools/viewer/dist/three.iife.js``,
+built by ``make install``: ``npm ci`` and ``npm run build`` in ``tools/viewer``) into
+``surfacenet_cli/viewer/``, where :func:`surfacenet_cli.view.find_three_bundle` looks first. Without
+it the wheel builds all the same (a warning says so) and ``surfacenet view`` says how to get it.
 """
 
 from __future__ import annotations
@@ -21,6 +26,16 @@ from setuptools.errors import FileError
 MODEL_SOURCE = "models"
 MODEL_PACKAGE_DIR = os.path.join("surfacenet_cli", "models")
 DEFAULT_MODEL = "surfacenet-compact.onnx"  # = surfacenet_cli.session.DEFAULT_MODEL_NAME
+
+
+VIEWER_BUNDLE = os.path.join("tools", "viewer", "dist", "three.iife.js")  # = surfacenet_cli.view.BUNDLE_NAME
+VIEWER_PACKAGE_DIR = os.path.join("surfacenet_cli", "viewer")
+
+
+def _viewer_bundle() -> list[str]:
+    here = os.path.dirname(os.path.abspath(__file__))
+    path = os.path.join(here, VIEWER_BUNDLE)
+    return [path] if os.path.isfile(path) else []
 
 
 def _model_files() -> list[str]:
@@ -44,13 +59,20 @@ class BuildPyWithModel(build_py):
         self.mkpath(target)
         for source in _model_files():
             self.copy_file(source, os.path.join(target, os.path.basename(source)))
+        bundle = _viewer_bundle()
+        if not bundle:
+            self.warn(f"{VIEWER_BUNDLE} is missing (make install builds it): the package's "
+                      "'surfacenet view' will say how to get it")
+        for source in bundle:
+            self.copy_file(source, os.path.join(self.build_lib, VIEWER_PACKAGE_DIR, os.path.basename(source)))
 
     def get_outputs(self, include_bytecode: bool = True) -> list[str]:
         outputs = super().get_outputs(include_bytecode)
         if getattr(self, "editable_mode", False):
             return outputs
         target = os.path.join(self.build_lib, MODEL_PACKAGE_DIR)
-        return outputs + [os.path.join(target, os.path.basename(f)) for f in _model_files()]
+        return (outputs + [os.path.join(target, os.path.basename(f)) for f in _model_files()]
+                + [os.path.join(self.build_lib, VIEWER_PACKAGE_DIR, os.path.basename(f)) for f in _viewer_bundle()])
 
 
 setup(cmdclass={"build_py": BuildPyWithModel})

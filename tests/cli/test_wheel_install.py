@@ -30,6 +30,7 @@ from surfacenet_cli.io import read_map, read_metadata
 ROOT = Path(__file__).resolve().parents[2]
 MODEL = ROOT / "models" / "surfacenet-compact.onnx"
 BUILD_INPUTS = ("setup.py", "setup.cfg", "pyproject.toml", "MANIFEST.in", "README.md")
+VIEWER_BUNDLE = ROOT / "tools" / "viewer" / "dist" / "three.iife.js"
 
 
 def _sha256(data: bytes) -> str:
@@ -71,6 +72,9 @@ def installed(tmp_path_factory) -> Installed:
                     ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
     # The whole models/ folder, checkpoints included: the build must pick the shipped files only.
     shutil.copytree(ROOT / "models", source / "models")
+    if VIEWER_BUNDLE.is_file():  # surfacenet view's three.js bundle (make install builds it)
+        (source / "tools" / "viewer" / "dist").mkdir(parents=True)
+        shutil.copy2(VIEWER_BUNDLE, source / "tools" / "viewer" / "dist" / VIEWER_BUNDLE.name)
 
     dist = base / "dist"
     _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "--no-index",
@@ -150,3 +154,21 @@ def test_model_flag_and_env_var_override_the_installed_model(installed, model, t
         _run([str(installed.surfacenet), "capture", str(photo), "-o", str(out), "--quiet", *args],
              cwd=installed.elsewhere, env=_clean_env(**extra))
         assert read_metadata(out / "p_normal.png")["surfacenet:model_sha256"] == local
+
+
+def test_wheel_carries_the_view_page_and_view_works_from_another_folder(installed):
+    with zipfile.ZipFile(installed.wheel) as whl:
+        names = set(whl.namelist())
+        assert {f"surfacenet_cli/viewer/{n}" for n in ("page.html", "viewer.js", "viewer.css")} <= names
+        if not VIEWER_BUNDLE.is_file():
+            pytest.skip("tools/viewer/dist/three.iife.js is not built (make install): the wheel has no bundle")
+        assert whl.read("surfacenet_cli/viewer/three.iife.js") == VIEWER_BUNDLE.read_bytes()
+    work = installed.elsewhere / "view"
+    work.mkdir()
+    random_photo(work / "photo.png", height=48, width=64)
+    _run([str(installed.surfacenet), "capture", "photo.png", "--workflow", "metal-rough", "--material", "gltf",
+          "--quiet", "--threads", "1"], cwd=work)
+    proc = _run([str(installed.surfacenet), "view", "photo"], cwd=work)
+    assert proc.stderr.strip() == "wrote photo.view.html"
+    page = (work / "photo.view.html").read_text(encoding="utf-8")
+    assert VIEWER_BUNDLE.read_text(encoding="utf-8").replace("</", "<\\/")[:2000] in page
