@@ -20,7 +20,7 @@
   const SHAPES = ["plane", "sphere"];
   const TILINGS = [1, 2, 4];
   const ENVIRONMENTS = ["studio", "uniform", "none"];
-  const ENVIRONMENT_INTENSITY = { studio: 0.8, uniform: 1.0, none: 0.0 };
+  const ENVIRONMENT_INTENSITY = { studio: 0.4, uniform: 1.0, none: 0.0 };
 
   const state = {
     shape: "plane", tiling: 1, environment: "studio", flashlight: true,
