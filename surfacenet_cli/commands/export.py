@@ -36,9 +36,11 @@ def export(checkpoint: Path, output: Path, quantize: str | None, name: str | Non
     """Export CHECKPOINT's generator to an ONNX file that `surfacenet capture` runs.
 
     The graph takes any batch and any height and width that are multiples of 8. Before anything
-    is written it is run through onnxruntime at two sizes (256x256 batch 2, 192x320) and compared
-    with PyTorch (max abs difference <= 1e-4). Run `surfacenet eval --model OUTPUT ...` to measure
-    the accuracy of an int8 file against the float one.
+    is written it is run through onnxruntime at two sizes (256x256 batch 2, 192x320), and its
+    error against a float64 PyTorch reference must stay within 4x PyTorch's own float32 error in
+    RMS and 16x at the worst value (plus about one float32 step): rounding noise passes on any CPU,
+    a wrong graph does not. Run `surfacenet eval --model OUTPUT ...` to measure the accuracy of an
+    int8 file against the float one.
     """
     from ..errors import SurfaceNetError
 
@@ -69,11 +71,12 @@ def export(checkpoint: Path, output: Path, quantize: str | None, name: str | Non
     except SurfaceNetError as exc:
         click.echo(f"error: {exc}", err=True)
         sys.exit(1)
-    parity = ", ".join(f"{k} {v:.1e}" for k, v in report.parity.items())
+    parity = ", ".join(f"{k} rms {v['onnx_rms']:.1e}/{v['pytorch_rms']:.1e} max {v['onnx_max']:.1e}/{v['pytorch_max']:.1e}"
+                       for k, v in report.parity.items())
     line = (f"{report.path}: {report.contract.name} {report.contract.version}, {report.parameters / 1e6:.2f} M params, "
             f"{report.gflops:.1f} GFLOPs/256², opset {report.opset}, {report.size_bytes / 2**20:.1f} MiB, "
             f"tiles {report.contract.tile_size}/{report.contract.tile_overlap}; "
-            f"fp32 parity max|diff| {parity}")
+            f"fp32 parity, error vs float64 (onnx/PyTorch fp32): {parity}")
     if report.quantized:
         q = ", ".join(f"{k} {v['max_abs_diff']:.1e}" for k, v in report.quantized.items())
         line += f"; int8 vs fp32 PyTorch max|diff| {q}"

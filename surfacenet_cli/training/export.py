@@ -5,8 +5,12 @@
 the ``surfacenet`` metadata entry (:mod:`surfacenet_cli.contract` plus extras: architecture and
 config, parameter count, GFLOPs, map encodings, training data summary, validation metrics,
 export details, tile advice), runs the file through onnxruntime on random inputs at two sizes,
-one non-square and one with batch 2, and refuses to write it unless every output matches
-PyTorch within ``tolerance`` (1e-4). ``quantize="int8"`` then quantises the verified graph with
+one non-square and one with batch 2, and refuses to write it unless it passes the
+:class:`ParityRule`: against a float64 PyTorch reference, the graph's error may be at most a small
+multiple of PyTorch's own float32 error (plus a floor of about one float32 step of the maps), so
+that float32 rounding noise, which differs between CPUs' kernels and grows where a model amplifies
+it (a fresh or barely trained one), never fails an export, and a wrong graph still does.
+``quantize="int8"`` then quantises the verified graph with
 ``onnxruntime.quantization`` (static, QDQ, per-channel int8 weights and uint8 activations on the
 convolutions only; the heads' sigmoid/tanh/normalisation stay float), calibrated on rendered
 procedural materials, and checks the result still runs at both sizes.
@@ -17,12 +21,14 @@ into place with ``os.replace`` only after verification.
 
 from __future__ import annotations
 
+import contextlib
+import copy
 import datetime as _dt
 import json
 import os
 import tempfile
 import warnings
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -43,6 +49,8 @@ __all__ = [
     "QUANTIZATIONS",
     "CALIBRATIONS",
     "VERIFY_SHAPES",
+    "PARITY_RULE",
+    "ParityRule",
     "ExportReport",
     "generator_from_checkpoint",
     "model_contract",
@@ -56,7 +64,103 @@ QUANTIZATIONS = ("int8",)
 CALIBRATIONS = ("procedural", "random")
 #: (batch, height, width) of the parity check: one square with batch 2, one non-square.
 VERIFY_SHAPES: tuple[tuple[int, int, int], ...] = ((2, 256, 256), (1, 192, 320))
-TOLERANCE = 1e-4
+
+
+#: float32's spacing at 1.0 (2**-23): the last bit of a map value near 1.
+_F32_STEP = float(np.finfo(np.float32).eps)
+
+
+def _rms(error: np.ndarray) -> float:
+    value = float(np.sqrt(np.mean(np.square(error))))
+    return value if np.isfinite(value) else float("inf")
+
+
+def _max_abs(error: np.ndarray) -> float:
+    value = float(np.max(np.abs(error)))
+    return value if np.isfinite(value) else float("inf")
+
+
+@dataclass(frozen=True)
+class ParityRule:
+    """When an exported graph counts as the PyTorch model it came from.
+
+    For each verification input, with ``ref`` the generator's output computed by PyTorch in
+    float64 (its weights and buffers cast up; the maps' final activation runs in float32, which
+    bounds the reference at ~1e-7), ``e_onnx = onnxruntime − ref`` and
+    ``e_fp32 = PyTorch float32 − ref``, the graph passes if both
+
+        rms(e_onnx)  <= rms_factor · rms(e_fp32)  + rms_floor
+        max|e_onnx| <= max_factor · max|e_fp32| + max_floor
+
+    hold (RMS and max over every output value of the batch). PyTorch's float32 error measures how
+    much this model amplifies float32 rounding: trained models stay near the maps' last bit
+    (rms 2e-8 to 9e-8, max 2e-7 to 1e-6), the 6-step ``compact-cpu`` model reaches rms 1.2e-6 and
+    max 1e-4 to 3e-4 on its normals. A correct graph's error is the same kind of noise from other
+    kernels (onnxruntime's; PyTorch's oneDNN for another ISA): pairs of them measured RMS ratios
+    of 0.6-1.5 and max ratios of 0.3-4.7 (docs/training.md), so ``4`` and ``16`` leave a margin.
+    A wrong graph's error is not rounding: a weight 1 % off, a swapped channel or a dropped bias
+    moved the maps of the tests' models 11 to 55,000 times past these limits.
+    The floors (one and eight float32 steps at 1.0, ``2**-23`` = 1.2e-7 and 9.5e-7; the maps lie
+    in [-1, 1]) keep a model whose float32 maps happen to be exact from failing on onnxruntime's
+    own last-bit rounding.
+    """
+
+    rms_factor: float = 4.0
+    rms_floor: float = _F32_STEP
+    max_factor: float = 16.0
+    max_floor: float = 8 * _F32_STEP
+
+    def measure(self, exported: np.ndarray, fp32: np.ndarray, reference: np.ndarray) -> dict[str, float]:
+        """The errors and limits for one input's outputs (same shapes).
+
+        Returns:
+            ``onnx_rms``, ``onnx_max`` (exported vs reference), ``pytorch_rms``, ``pytorch_max``
+            (float32 PyTorch vs reference), ``onnx_vs_pytorch_max`` (max |exported − float32|),
+            ``rms_limit`` and ``max_limit``; inf where a value is not finite.
+        """
+        ref = np.asarray(reference, dtype=np.float64)
+        out = np.asarray(exported, dtype=np.float64)
+        f32 = np.asarray(fp32, dtype=np.float64)
+        values = {"onnx_rms": _rms(out - ref), "onnx_max": _max_abs(out - ref),
+                  "pytorch_rms": _rms(f32 - ref), "pytorch_max": _max_abs(f32 - ref),
+                  "onnx_vs_pytorch_max": _max_abs(out - f32)}
+        values["rms_limit"] = self.rms_factor * values["pytorch_rms"] + self.rms_floor
+        values["max_limit"] = self.max_factor * values["pytorch_max"] + self.max_floor
+        return values
+
+    @staticmethod
+    def accepts(values: Mapping[str, float]) -> bool:
+        """Whether :meth:`measure`'s ``values`` pass (never where PyTorch's own error is not finite)."""
+        return bool(np.isfinite(values["pytorch_rms"]) and np.isfinite(values["pytorch_max"])
+                and values["onnx_rms"] <= values["rms_limit"] and values["onnx_max"] <= values["max_limit"])
+
+    def describe(self) -> str:
+        """The rule in one line, for the metadata and messages."""
+        return (f"per input, vs a float64 PyTorch reference: rms(onnx error) <= {self.rms_factor:g} x "
+                f"rms(PyTorch float32 error) + {self.rms_floor:.3g} and max(onnx error) <= {self.max_factor:g} x "
+                f"max(PyTorch float32 error) + {self.max_floor:.3g}")
+
+
+#: The rule every export must pass.
+PARITY_RULE = ParityRule()
+
+
+@contextlib.contextmanager
+def _ieee_math() -> Iterator[None]:
+    """Plain float32/float64 arithmetic for tracing and for the PyTorch side of the check, whatever
+    the caller has set: no autocast (a bf16 training process that exports would otherwise trace
+    casts into the graph and measure a bf16 reference) and no reduced-precision oneDNN math
+    (``fp32_precision`` "bf16"/"tf32", set e.g. by ``set_float32_matmul_precision("medium")``)."""
+    backends = [getattr(torch.backends.mkldnn, name, None) for name in ("conv", "matmul")]
+    saved = [(b, b.fp32_precision) for b in backends if b is not None and hasattr(b, "fp32_precision")]
+    try:
+        for backend, _ in saved:
+            backend.fp32_precision = "ieee"
+        with torch.autocast("cpu", enabled=False):
+            yield
+    finally:
+        for backend, value in saved:
+            backend.fp32_precision = value
 
 
 def default_overlap(tile_size: int) -> int:
@@ -93,7 +197,7 @@ class ExportReport:
         path: the ONNX file.
         contract: the metadata written into it.
         parameters, gflops: generator size; GFLOPs per 256² forward (2 × conv/linear MACs).
-        parity: ``"BxHxW" -> max |onnxruntime − PyTorch|`` of the float32 graph.
+        parity: ``"BxHxW" ->`` :meth:`ParityRule.measure`'s errors and limits of the float32 graph.
         quantized: int8 vs PyTorch: ``"BxHxW" -> {"max_abs_diff", "mean_abs_diff"}`` (empty
             without quantisation).
         size_bytes: size of the written file.
@@ -105,7 +209,7 @@ class ExportReport:
     gflops: float
     opset: int
     exporter: str
-    parity: Mapping[str, float]
+    parity: Mapping[str, Mapping[str, float]]
     quantized: Mapping[str, Mapping[str, float]] = field(default_factory=dict)
     size_bytes: int = 0
 
@@ -248,18 +352,47 @@ def _check_dynamic(path: Path, session: Any) -> None:
         raise ModelError(f"{path}: exported graph input {inp.name!r} is not dynamic in batch/height/width: {inp.shape}")
 
 
-def _compare(gen: SurfaceNetGenerator, session: Any, shapes: Sequence[tuple[int, int, int]], input_name: str,
-             output_name: str) -> dict[str, dict[str, float]]:
+def _verify_inputs(gen: SurfaceNetGenerator, shapes: Sequence[tuple[int, int, int]]) -> Iterator[tuple[str, np.ndarray]]:
+    """``("BxHxW", photo)`` for each verification shape: uniform noise in [-1, 1], fixed seed."""
     rng = np.random.default_rng(20210)
-    result = {}
     for batch, height, width in shapes:
         photo = rng.uniform(-1.0, 1.0, size=(batch, _input_channels(gen), height, width)).astype(np.float32)
-        with torch.no_grad():
+        yield f"{batch}x{height}x{width}", photo
+
+
+def _run_graph(session: Any, photo: np.ndarray, key: str, want: tuple[int, ...], input_name: str,
+               output_name: str) -> np.ndarray:
+    (out,) = session.run([output_name], {input_name: photo})
+    if out.shape != want:
+        raise ModelError(f"exported graph gives shape {out.shape} for input {key}, PyTorch {want}")
+    return out
+
+
+def _parity(gen: SurfaceNetGenerator, session: Any, shapes: Sequence[tuple[int, int, int]], input_name: str,
+            output_name: str, rule: ParityRule, source: str) -> dict[str, dict[str, float]]:
+    """:meth:`ParityRule.measure` at each shape: the graph and PyTorch float32 against PyTorch float64."""
+    reference = copy.deepcopy(gen).double()
+    result = {}
+    for key, photo in _verify_inputs(gen, shapes):
+        with torch.no_grad(), _ieee_math():
+            fp32 = gen(torch.from_numpy(photo)).numpy()
+            ref = reference(torch.from_numpy(photo).double()).double().numpy()
+        if not (np.isfinite(fp32).all() and np.isfinite(ref).all()):
+            raise ModelError(f"{source}: the generator's own PyTorch outputs are not finite for input {key}; "
+                             "nothing written")
+        out = _run_graph(session, photo, key, fp32.shape, input_name, output_name)
+        result[key] = rule.measure(out, fp32, ref)
+    return result
+
+
+def _compare(gen: SurfaceNetGenerator, session: Any, shapes: Sequence[tuple[int, int, int]], input_name: str,
+             output_name: str) -> dict[str, dict[str, float]]:
+    """Max and mean |graph − PyTorch float32| at each shape (the int8 graph's report)."""
+    result = {}
+    for key, photo in _verify_inputs(gen, shapes):
+        with torch.no_grad(), _ieee_math():
             ref = gen(torch.from_numpy(photo)).numpy()
-        (out,) = session.run([output_name], {input_name: photo})
-        key = f"{batch}x{height}x{width}"
-        if out.shape != ref.shape:
-            raise ModelError(f"exported graph gives shape {out.shape} for input {key}, PyTorch {ref.shape}")
+        out = _run_graph(session, photo, key, ref.shape, input_name, output_name)
         diff = np.abs(out.astype(np.float64) - ref.astype(np.float64))
         result[key] = {"max_abs_diff": float(diff.max()) if np.isfinite(diff).all() else float("inf"),
                        "mean_abs_diff": float(diff.mean())}
@@ -344,7 +477,7 @@ def export_onnx(
     tile_size: int | None = None,
     tile_overlap: int | None = None,
     verify_shapes: Sequence[tuple[int, int, int]] = VERIFY_SHAPES,
-    tolerance: float = TOLERANCE,
+    parity_rule: ParityRule = PARITY_RULE,
     threads: int | None = None,
     progress: Callable[[str], None] | None = None,
 ) -> ExportReport:
@@ -363,7 +496,7 @@ def export_onnx(
         tile_size, tile_overlap: tiling advice written into the contract (None: the checkpoint's
             :func:`trained_tile`; an overlap left None with a given size: :func:`default_overlap`).
         verify_shapes: ``(batch, height, width)`` inputs of the parity check (multiples of 8).
-        tolerance: largest accepted max-abs difference between onnxruntime and PyTorch.
+        parity_rule: when the float32 graph counts as the PyTorch model (:class:`ParityRule`).
         progress: called with a short stage description before each stage.
     Raises:
         ModelError: unreadable checkpoint, weights that do not fit, export or parity failure.
@@ -411,25 +544,33 @@ def export_onnx(
     try:
         say(f"exporting ({exporter}, opset {opset})")
         try:
-            _export_graph(gen, tmp, opset=opset, exporter=exporter, input_name=input_name, output_name=output_name)
+            with _ieee_math():
+                _export_graph(gen, tmp, opset=opset, exporter=exporter, input_name=input_name,
+                              output_name=output_name)
         except Exception as exc:  # exporter failures come in many types
             raise ModelError(f"{source}: ONNX export failed ({type(exc).__name__}: {str(exc)[:300]})") from None
         say("verifying against PyTorch")
-        session = _session(tmp, threads)
+        try:
+            session = _session(tmp, threads)
+        except Exception as exc:  # onnxruntime raises its own exception types
+            raise ModelError(f"{output}: onnxruntime cannot load the exported graph ({' '.join(str(exc).split())[:300]}); "
+                             "nothing written") from None
         _check_dynamic(output, session)
-        parity = _compare(gen, session, verify_shapes, input_name, output_name)
-        worst = max(v["max_abs_diff"] for v in parity.values())
-        if not worst <= tolerance:
-            details = ", ".join(f"{k}: {v['max_abs_diff']:.3g}" for k, v in parity.items())
-            raise ModelError(f"{output}: exported graph differs from PyTorch by more than {tolerance:g} ({details}); "
-                             "nothing written")
+        parity = _parity(gen, session, verify_shapes, input_name, output_name, parity_rule, source)
+        failed = {k: v for k, v in parity.items() if not parity_rule.accepts(v)}
+        if failed:
+            details = "; ".join(f"{k}: rms {v['onnx_rms']:.2g} (limit {v['rms_limit']:.2g}), "
+                                f"max {v['onnx_max']:.2g} (limit {v['max_limit']:.2g})" for k, v in failed.items())
+            raise ModelError(f"{output}: exported graph differs from PyTorch by more than float32 rounding "
+                             f"(error vs float64 reference, {details}); nothing written")
         export_info: dict[str, Any] = {
             "exporter": exporter,
             "opset": opset,
             "torch": torch.__version__,
             "created_utc": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
-            "parity_tolerance": tolerance,
-            "parity_max_abs_diff": {k: v["max_abs_diff"] for k, v in parity.items()},
+            "parity_rule": parity_rule.describe(),
+            "parity": parity,
+            "parity_max_abs_diff": {k: v["onnx_vs_pytorch_max"] for k, v in parity.items()},
             "quantization": None,
             "eval_hint": "surfacenet eval --model THIS.onnx ... reports the paper metrics of this file",
         }
@@ -466,5 +607,5 @@ def export_onnx(
         tmp_q.unlink(missing_ok=True)
     gflops = contract.extras["model"]["gflops_per_256px"]
     return ExportReport(path=output, contract=contract, parameters=count_parameters(gen), gflops=gflops,
-                        opset=opset, exporter=exporter, parity={k: v["max_abs_diff"] for k, v in parity.items()},
+                        opset=opset, exporter=exporter, parity=parity,
                         quantized=quantized, size_bytes=output.stat().st_size)

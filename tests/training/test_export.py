@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -16,7 +19,14 @@ from click.testing import CliRunner  # noqa: E402
 from surfacenet_cli.cli import main  # noqa: E402
 from surfacenet_cli.contract import METADATA_KEY, parse_contract  # noqa: E402
 from surfacenet_cli.errors import InputError, ModelError  # noqa: E402
-from surfacenet_cli.training.export import default_overlap, export_onnx, trained_tile  # noqa: E402
+from surfacenet_cli.training import export as export_module  # noqa: E402
+from surfacenet_cli.training.export import (  # noqa: E402
+    PARITY_RULE,
+    ParityRule,
+    default_overlap,
+    export_onnx,
+    trained_tile,
+)
 from surfacenet_cli.training.networks import build_generator, count_parameters  # noqa: E402
 
 TINY = {"name": "compact", "layers": [1, 1, 1, 1], "widths": [8, 8, 16, 16], "stem": 8, "aspp_channels": 16,
@@ -63,9 +73,16 @@ def exported(checkpoint, tmp_path_factory):
 
 
 def test_parity_reported_at_two_sizes(exported):
-    _, report = exported
+    path, report = exported
     assert set(report.parity) == {"2x64x64", "1x48x80"}
-    assert all(v <= 1e-4 for v in report.parity.values())
+    for values in report.parity.values():
+        assert PARITY_RULE.accepts(values)
+        assert values["onnx_vs_pytorch_max"] <= values["onnx_max"] + values["pytorch_max"]  # triangle inequality
+        # This model is well conditioned: the limits stay at a few float32 steps of the maps.
+        assert values["rms_limit"] < 1e-6 and values["max_limit"] < 2e-5
+    recorded = parse_contract(_meta(path)[METADATA_KEY]).extras["export"]
+    assert {k: pytest.approx(v) for k, v in report.parity.items()} == recorded["parity"]
+    assert recorded["parity_rule"] == PARITY_RULE.describe() and "float64" in recorded["parity_rule"]
 
 
 def test_graph_is_dynamic_and_matches_pytorch_at_an_unseen_size(exported, checkpoint):
@@ -143,7 +160,7 @@ def test_parity_failure_writes_nothing(checkpoint, tmp_path):
     target = tmp_path / "model.onnx"
     target.write_bytes(b"previous model")
     with pytest.raises(ModelError, match="differs from PyTorch.*nothing written"):
-        export_onnx(checkpoint[0], target, verify_shapes=SHAPES[1:], tolerance=0.0, threads=1)
+        export_onnx(checkpoint[0], target, verify_shapes=SHAPES[1:], parity_rule=ParityRule(0, 0, 0, 0), threads=1)
     assert target.read_bytes() == b"previous model"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["model.onnx"]
 
@@ -217,7 +234,7 @@ def test_export_advises_the_trained_tile_unless_told(checkpoint, tmp_path):
 def test_dynamo_exporter(checkpoint, tmp_path):
     report = export_onnx(checkpoint[0], tmp_path / "d.onnx", exporter="dynamo", opset=18, verify_shapes=SHAPES,
                          threads=1)
-    assert all(v <= 1e-4 for v in report.parity.values())
+    assert all(PARITY_RULE.accepts(v) for v in report.parity.values())
     assert parse_contract(_meta(tmp_path / "d.onnx")[METADATA_KEY]).extras["export"]["exporter"] == "dynamo"
 
 
@@ -235,7 +252,7 @@ def test_generator_without_image_pooling_exports_with_parity(tmp_path):
     path = tmp_path / "np.pt"
     torch.save({"generator": gen.state_dict(), "generator_config": gen.config, "step": 1, "config": {}}, path)
     report = export_onnx(path, tmp_path / "np.onnx", verify_shapes=SHAPES, name="np", threads=1)
-    assert max(report.parity.values()) < 1e-4
+    assert all(PARITY_RULE.accepts(v) for v in report.parity.values())
     out = _session(tmp_path / "np.onnx").run(None, {"image": np.zeros((1, 3, 64, 64), np.float32)})[0]
     assert out.shape == (1, 10, 64, 64)
 
@@ -254,7 +271,7 @@ def test_encoder_skips_export_with_parity_and_stay_shift_equivariant(tmp_path):
     path = tmp_path / "enc.pt"
     torch.save({"generator": gen.state_dict(), "generator_config": gen.config, "step": 1, "config": {}}, path)
     report = export_onnx(path, tmp_path / "enc.onnx", verify_shapes=SHAPES, name="enc", threads=1)
-    assert max(report.parity.values()) < 1e-4
+    assert all(PARITY_RULE.accepts(v) for v in report.parity.values())
     assert report.parameters == count_parameters(gen)
     contract = parse_contract(_meta(tmp_path / "enc.onnx")[METADATA_KEY])
     assert contract.extras["model"]["config"]["encoder_skips"] is True
@@ -270,3 +287,243 @@ def test_encoder_skips_export_with_parity_and_stay_shift_equivariant(tmp_path):
         for key, old in gen.grown_inputs.items():
             params[key][old:].zero_()
         assert np.abs(full - gen(torch.from_numpy(photo)).numpy()).max() > 1e-3
+
+
+# ------------------------------------------------------------------------------ the parity rule
+#
+# Float32 rounding differs between CPUs' kernels (onnxruntime's, oneDNN's for AVX2, AVX-512 or
+# AMX) and a model amplifies it where it is ill conditioned: the 6-step `compact-cpu` model's
+# normals reach max|float32 − float64| ~3e-4, so a fixed 1e-4 between onnxruntime and PyTorch
+# refused a correct graph (issue 29, item 6). The rule compares both against float64 instead.
+
+
+def _noise(rng, shape, sigma):
+    return rng.normal(0.0, sigma, shape)
+
+
+def test_parity_rule_values_are_the_rms_and_max_of_each_error():
+    ref = np.zeros((1, 2, 1, 2))
+    fp32 = np.array([3e-6, -4e-6, 0.0, 0.0]).reshape(ref.shape)
+    onnx_out = np.array([0.0, 0.0, 1e-6, -1e-6]).reshape(ref.shape)
+    values = ParityRule(rms_factor=2.0, rms_floor=1e-7, max_factor=3.0, max_floor=1e-6).measure(onnx_out, fp32, ref)
+    assert values["pytorch_rms"] == pytest.approx(np.sqrt((9 + 16) / 4) * 1e-6)  # 2.5e-6
+    assert values["pytorch_max"] == pytest.approx(4e-6)
+    assert values["onnx_rms"] == pytest.approx(np.sqrt(2 / 4) * 1e-6)
+    assert values["onnx_max"] == pytest.approx(1e-6)
+    assert values["onnx_vs_pytorch_max"] == pytest.approx(4e-6)
+    assert values["rms_limit"] == pytest.approx(2.0 * 2.5e-6 + 1e-7)
+    assert values["max_limit"] == pytest.approx(3.0 * 4e-6 + 1e-6)
+
+
+@pytest.mark.parametrize("amplification", [1e-3, 1.0, 1e3])
+def test_parity_rule_is_invariant_to_how_much_the_model_amplifies_rounding(amplification):
+    """Independent float32-like noise of similar size passes and 8x the noise fails, whatever the
+    noise's scale (without floors, the rule only sees ratios)."""
+    rng = np.random.default_rng(5)
+    rule = ParityRule(rms_floor=0.0, max_floor=0.0)
+    shape, sigma = (2, 10, 64, 64), 1e-7 * amplification
+    ref = rng.uniform(0.0, 1.0, shape)
+    fp32 = ref + _noise(rng, shape, sigma)
+    for ratio in (0.5, 1.0, 2.0):
+        assert rule.accepts(rule.measure(ref + _noise(rng, shape, ratio * sigma), fp32, ref))
+    assert not rule.accepts(rule.measure(ref + _noise(rng, shape, 8 * sigma), fp32, ref))
+
+
+def test_parity_rule_catches_a_local_error_and_non_finite_values():
+    rng = np.random.default_rng(6)
+    shape = (1, 10, 64, 64)
+    ref = rng.uniform(0.0, 1.0, shape)
+    fp32 = ref + _noise(rng, shape, 1e-6)
+    good = ref + _noise(rng, shape, 1e-6)
+    assert PARITY_RULE.accepts(PARITY_RULE.measure(good, fp32, ref))
+    spiked = good.copy()
+    spiked[0, 4, 10, 10] += 20 * np.abs(fp32 - ref).max()  # one wrong value: the RMS hardly moves
+    values = PARITY_RULE.measure(spiked, fp32, ref)
+    assert values["onnx_rms"] <= values["rms_limit"] and not PARITY_RULE.accepts(values)
+    nan = good.copy()
+    nan[0, 0, 0, 0] = np.nan
+    assert not PARITY_RULE.accepts(PARITY_RULE.measure(nan, fp32, ref))
+    assert not PARITY_RULE.accepts(PARITY_RULE.measure(good, nan, ref))  # PyTorch's own NaN never passes
+
+
+def test_parity_floor_is_about_one_float32_step():
+    """Where float32 PyTorch happens to be exact, one float32 step at 1.0 on every value still
+    passes (and eight on a few); 1e-6 on every value does not."""
+    ref = np.linspace(0.0, 1.0, 4096, dtype=np.float32).astype(np.float64)
+    step = 2.0**-23  # np.spacing(np.float32(1.0))
+    last_bit = ref + step * np.where(np.arange(4096) % 2, 1.0, -1.0)
+    assert PARITY_RULE.accepts(PARITY_RULE.measure(last_bit, ref, ref))
+    few = ref.copy()
+    few[::512] += 8 * step
+    assert PARITY_RULE.accepts(PARITY_RULE.measure(few, ref, ref))
+    assert not PARITY_RULE.accepts(PARITY_RULE.measure(ref + 1e-6, ref, ref))
+
+
+# ------------------------------------------------------------------------------ models that must export
+
+def _trained(tmp_path_factory, name: str, **changes):
+    from surfacenet_cli.training import config as tc
+    from surfacenet_cli.training.trainer import Trainer
+
+    cfg = tc.merge(tc.preset("tiny-test"), {"steps": 6, **changes})
+    run = tmp_path_factory.mktemp(name)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        Trainer(cfg, run).run()
+    finally:
+        torch.set_num_threads(threads)
+    return run / "last.pt"
+
+
+#: `compact-cpu`'s traits on the tiny generator: light channels, no image pooling, a weight
+#: average (after 6 steps nearly the initial weights) with re-estimated BatchNorm statistics —
+#: the recipe of the model that failed to export, and the worst conditioned of these.
+RECIPE = {"generator": {"light_channels": 3, "aspp_image_pooling": False}, "ema_decay": 0.999, "ema_bn_batches": 6}
+
+
+@pytest.fixture(scope="module")
+def six_steps(tmp_path_factory):
+    return _trained(tmp_path_factory, "six", **RECIPE)
+
+
+def _fresh_checkpoint(**changes) -> dict:
+    torch.manual_seed(11)
+    gen = build_generator({**TINY, **changes})  # BatchNorm statistics as initialised: mean 0, var 1
+    return {"generator": gen.state_dict(), "generator_config": gen.config, "step": 0, "config": {}}
+
+
+@pytest.mark.parametrize("changes", [{}, RECIPE["generator"]], ids=["tiny", "light-channels"])
+def test_a_freshly_initialised_model_exports(changes, tmp_path):
+    report = export_onnx(_fresh_checkpoint(**changes), tmp_path / "fresh.onnx", verify_shapes=SHAPES, threads=1)
+    assert set(report.parity) == {"2x64x64", "1x48x80"} and (tmp_path / "fresh.onnx").is_file()
+    assert all(PARITY_RULE.accepts(v) for v in report.parity.values())
+
+
+def test_a_six_step_model_exports(six_steps, tmp_path):
+    report = export_onnx(six_steps, tmp_path / "six.onnx", verify_shapes=SHAPES, threads=1)
+    assert all(PARITY_RULE.accepts(v) for v in report.parity.values())
+    # Its float32 rounding is amplified well above a trained model's (the fixture's < 1e-7).
+    assert max(v["pytorch_rms"] for v in report.parity.values()) > 1e-7
+
+
+@pytest.mark.slow
+def test_a_six_step_bf16_model_exports_against_a_float32_reference(tmp_path_factory, tmp_path):
+    """A run under bf16 autocast (emulated on CPUs without native bf16) keeps float32 weights;
+    export, even called inside a bf16 autocast, traces and checks in float32/float64."""
+    ckpt = _trained(tmp_path_factory, "bf16", precision="bf16", **RECIPE)
+    assert torch.load(ckpt, weights_only=False)["config"]["precision"] == "bf16"
+    before = torch.backends.mkldnn.conv.fp32_precision
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        report = export_onnx(ckpt, tmp_path / "bf16.onnx", verify_shapes=SHAPES, threads=1)
+        assert torch.is_autocast_enabled("cpu")
+    assert torch.backends.mkldnn.conv.fp32_precision == before
+    for values in report.parity.values():
+        assert PARITY_RULE.accepts(values)
+        assert values["pytorch_rms"] < 1e-5  # a bf16 PyTorch side would be ~1e-3 off float64
+    graph = onnx.load(str(tmp_path / "bf16.onnx")).graph
+    casts = [a.i for n in graph.node if n.op_type == "Cast" for a in n.attribute if a.name == "to"]
+    assert onnx.TensorProto.BFLOAT16 not in casts
+    assert all(i.data_type == onnx.TensorProto.FLOAT for i in graph.initializer if i.data_type != onnx.TensorProto.INT64)
+
+
+def test_a_checkpoint_with_bf16_weights_exports(tmp_path):
+    ckpt = _fresh_checkpoint()
+    ckpt["generator"] = {k: v.to(torch.bfloat16) if v.is_floating_point() else v for k, v in ckpt["generator"].items()}
+    ckpt["config"] = {"precision": "bf16"}
+    report = export_onnx(ckpt, tmp_path / "w.onnx", verify_shapes=SHAPES[1:], threads=1)
+    assert all(PARITY_RULE.accepts(v) for v in report.parity.values())
+
+
+_ISA_SCRIPT = """
+import json, sys, torch
+from surfacenet_cli.training.export import export_onnx
+torch.set_num_threads(1)
+report = export_onnx(sys.argv[1], sys.argv[2], verify_shapes={shapes!r}, threads=1)
+print(json.dumps({{"capability": torch.backends.cpu.get_cpu_capability(), "parity": report.parity}}))
+"""
+
+
+@pytest.mark.filterwarnings("ignore:TF32 acceleration on top of oneDNN")
+def test_the_check_passes_across_the_kernels_this_cpu_offers(six_steps, tmp_path):
+    """PyTorch on other kernels (oneDNN without its blocked layouts, oneDNN capped at SSE4.1 with
+    ATen's scalar kernels) rounds differently, as another CPU would: the export passes under each."""
+    default = export_onnx(six_steps, tmp_path / "a.onnx", verify_shapes=SHAPES, threads=1).parity
+    with torch.backends.mkldnn.flags(enabled=False):
+        plain = export_onnx(six_steps, tmp_path / "b.onnx", verify_shapes=SHAPES, threads=1).parity
+    env = {**os.environ, "ONEDNN_MAX_CPU_ISA": "SSE41", "ATEN_CPU_CAPABILITY": "default", "OMP_NUM_THREADS": "1"}
+    done = subprocess.run([sys.executable, "-c", _ISA_SCRIPT.format(shapes=SHAPES), str(six_steps),
+                           str(tmp_path / "c.onnx")], env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    assert result["capability"] == "DEFAULT"
+    for key in default:
+        for other in (plain, result["parity"]):
+            assert PARITY_RULE.accepts(other[key])
+            assert other[key]["pytorch_max"] != default[key]["pytorch_max"]  # other kernels really ran
+
+
+# ------------------------------------------------------------------------------ wrong graphs are refused
+
+def _scale(factor: float):
+    return lambda a: a * np.float32(factor)
+
+
+def _swap_first_two(a):
+    a = a.copy()
+    a[[0, 1]] = a[[1, 0]]
+    return a
+
+
+#: Realistic export bugs: (ONNX node, its input index, change). Node names are the legacy
+#: exporter's module paths.
+CORRUPTIONS = {
+    "a weight 1 % off": [("/decoder.1/res/res.0/conv1/Conv", 1, _scale(1.01))],
+    "two channels swapped": [("/decoder.2/res/res.0/conv2/Conv", 1, _swap_first_two)],
+    "a dropped bias": [("/roughness/Conv", 2, np.zeros_like)],
+}
+
+
+def _corrupting_export(edits):
+    from onnx import numpy_helper
+
+    original = export_module._export_graph
+
+    def export_graph(gen, path, **kwargs):
+        original(gen, path, **kwargs)
+        model = onnx.load(str(path))
+        inits = {i.name: i for i in model.graph.initializer}
+        nodes = {n.name: n for n in model.graph.node}
+        for node, index, change in edits:
+            init = inits[nodes[node].input[index]]
+            init.CopyFrom(numpy_helper.from_array(change(numpy_helper.to_array(init)).astype(np.float32), init.name))
+        onnx.save(model, str(path))
+
+    return export_graph
+
+
+@pytest.mark.parametrize("bug", sorted(CORRUPTIONS))
+@pytest.mark.parametrize("model", ["fresh", "six steps"])
+def test_a_corrupted_graph_is_refused_and_nothing_written(bug, model, six_steps, tmp_path, monkeypatch):
+    source = _fresh_checkpoint() if model == "fresh" else six_steps
+    target = tmp_path / "model.onnx"
+    target.write_bytes(b"previous model")
+    monkeypatch.setattr(export_module, "_export_graph", _corrupting_export(CORRUPTIONS[bug]))
+    with pytest.raises(ModelError) as info:
+        export_onnx(source, target, verify_shapes=SHAPES, threads=1)
+    message = str(info.value)
+    assert "differs from PyTorch by more than float32 rounding" in message and message.endswith("nothing written")
+    assert "\n" not in message and "2x64x64: rms" in message
+    assert target.read_bytes() == b"previous model"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["model.onnx"]
+
+
+def test_a_graph_onnxruntime_cannot_load_is_a_one_line_error(checkpoint, tmp_path, monkeypatch):
+    def broken(gen, path, **kwargs):
+        path.write_bytes(b"not an onnx file")
+
+    monkeypatch.setattr(export_module, "_export_graph", broken)
+    with pytest.raises(ModelError, match="onnxruntime cannot load the exported graph.*nothing written") as info:
+        export_onnx(checkpoint[0], tmp_path / "m.onnx", verify_shapes=SHAPES[1:], threads=1)
+    assert "\n" not in str(info.value)
+    assert list(tmp_path.iterdir()) == []
