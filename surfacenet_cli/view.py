@@ -32,7 +32,8 @@ camera, in **plane widths** (the plane is 1 wide and ``H / W`` high).
   estimated from the photo now (:func:`surfacenet_cli.light.estimate_flash`); when neither
   works, it is assumed at the centre, :data:`~surfacenet_cli.light.HEIGHT_PRIOR` long sides up.
   The camera is assumed straight above the centre at the flash's height, its field of view
-  just covering the plane (a phone's flash sits beside its lens).
+  just covering the plane (a phone's flash sits beside its lens). The exposure is matched to
+  the photo's mean luminance (:func:`lambertian_exposure`).
 
 The render of a photo's view lights the material with one point light of intensity
 ``exposure * pi * d**2`` (``d`` the light's distance from the origin): a white Lambertian
