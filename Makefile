@@ -23,8 +23,12 @@ INIT   ?= models/checkpoints/surfacenet-compact.pt
 BLENDER_VENV ?= .venv-blender
 BPY_VERSION  ?= 5.0.1
 PHOTO  ?= examples/photos/painted_planks.png
+# make data: the real-material pool (docs/material-pool.md) from these Debian packages, installed
+# with apt-get (as root) unless DEB_ROOT names a folder they were unpacked into (dpkg -x).
+POOL_PACKAGES ?= redeclipse-data 0ad-data supertuxkart-data
+DEB_ROOT ?= /
 
-.PHONY: install demo test test-fast wheel bench bench-train train train-gpu lint fidelity eval synth clean blender-venv blender-check chromium
+.PHONY: install demo test test-fast wheel bench bench-train train train-gpu lint fidelity eval synth clean blender-venv blender-check data chromium
 
 install: $(STAMP)
 
@@ -91,6 +95,14 @@ chromium:
 	@if command -v chromium >/dev/null || [ -n "$$SURFACENET_CHROMIUM" ]; then echo "chromium: $$(command -v chromium || echo $$SURFACENET_CHROMIUM)"; \
 	elif [ "$$(id -u)" = 0 ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium; \
 	else sudo apt-get update -qq && sudo DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium; fi
+
+# The real-material training pool: data/pool/ (ignored) and configs/pool-manifest.json.
+data: install
+	@if [ "$(DEB_ROOT)" = / ]; then \
+		missing=$$(for p in $(POOL_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || echo $$p; done); \
+		if [ -n "$$missing" ]; then set -x; apt-get install -y --no-install-recommends $$missing; fi; \
+	fi
+	$(PY) scripts/build_pool.py --root $(DEB_ROOT) --out data/pool --manifest configs/pool-manifest.json
 
 # Blender as a Python module, apart from .venv: it pins numpy < 2, which the capture path's
 # OpenImageIO and colour-science do not accept.
