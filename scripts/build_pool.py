@@ -4,7 +4,8 @@ Reads the installed packages (or packages unpacked under ``--root``), converts e
 material to the project's conventions (:mod:`surfacenet_cli.training.pool`), drops near
 duplicates (among themselves and against ``../shared/data``'s materials), and writes
 
-- ``data/pool/<id>/`` in the ``pbr`` layout (maps at most 512 px), ignored by git;
+- ``data/pool/<family>/<id>/`` in the ``pbr`` layout (maps at most 512 px), ignored by git: one
+  ``material_folder`` training source per family, so that each family gets its own weight;
 - ``configs/pool-manifest.json``: per material the package and version, original files, licence
   (from the package's ``/usr/share/doc/PKG/copyright``), conversions, roughness source, checks
   and perceptual hashes; and every candidate that was left out, with the reason.
@@ -166,7 +167,7 @@ def redeclipse(root: Path) -> Iterator[Candidate]:
 
 def _id(family: str, relative: Path, stem: str) -> str:
     parts = [p for p in relative.parent.parts] + [stem]
-    return family + "__" + re.sub(r"[^A-Za-z0-9]+", "_", "_".join(parts)).strip("_").lower()
+    return family + "__" + re.sub(r"[^A-Za-z0-9]+", "_", "_".join(parts)).strip("_")
 
 
 def _effect_exponent(z: zipfile.ZipFile, names: set[str], material: str, default: float) -> float:
@@ -252,7 +253,11 @@ def zeroad(root: Path, scratch: Path, kind: str) -> Iterator[Candidate]:
         if spec and member_of(spec):
             files["specular"] = member_of(spec)
         notes = [] if normal_member and base_member else ["texture missing from the archive"]
-        yield Candidate(_id("0ad", Path(kind) / Path(normal_file).parent, stem), f"0ad_{kind}", "0ad-data", files,
+        if "norm" not in normal_file.rsplit("/", 1)[-1].lower():
+            # One actor names its colour texture as normTex; such a "normal map" is not one.
+            notes.append(f"normTex {normal_file} is not a normal map file")
+            stem += "_as_normal"
+        yield Candidate(_id("0ad", Path(kind) / normal_file, stem), f"0ad_{kind}", "0ad-data", files,
                         licence_of(paragraphs, "binaries/data/mods/public/" + files["normal"]), read,
                         f"constant:{exponent:g}", notes,
                         # Terrains ignore alpha; player_trans / no_trans models use it as a mask.
@@ -338,11 +343,13 @@ def convert(candidate: Candidate, family_flip: bool) -> tuple[pool.PoolMaterial,
     # Per material: a clear integrability verdict overrides the family's convention; where it is
     # undecided, a height map (if any) may; else the family's convention stands.
     ratio = pool.integrability_ratio(normal)
-    height_says_flip = None
+    height_says_flip = height = None
     if "height" in candidate.files:
         height = pool.downscale(candidate.read(candidate.files["height"])[..., :1])
         if height.shape[:2] == shape:
             height_says_flip = bool(green_contradicts_height(normal, height))
+        else:
+            height = None
     why = None
     decided_by = "integrability" if not FLIP_BELOW <= ratio <= 1.0 / FLIP_BELOW else "family convention"
     if ratio < FLIP_BELOW:
@@ -378,6 +385,9 @@ def convert(candidate: Candidate, family_flip: bool) -> tuple[pool.PoolMaterial,
         "height_contradicts_green": height_says_flip,
     }
     checks["green_sign_from"] = decided_by
+    if height is not None:
+        # The absolute test: both positive = the relief reads the right way up (white = high).
+        checks["height_slope_correlations"] = [round(c, 3) for c in pool.slope_correlations(normal, height)]
     material = pool.PoolMaterial(candidate.id, linear, normal, roughness, metallic)
     return material, {"conversions": conversions, "roughness_source": roughness_source, "checks": checks}
 
@@ -452,6 +462,7 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True)
     entries, left_out, family_report = [], [], {}
     kept_hashes: list[tuple[int, int]] = []
+    seen_ids: set[str] = set()
     with tempfile.TemporaryDirectory() as scratch:
         for family in families:
             package = PACKAGES[family]
@@ -473,6 +484,9 @@ def main(argv: list[str] | None = None) -> int:
                                      "sample_integrability_ratios": ratios}
             print(f"{family}: {len(candidates)} candidates, {family_report[family]['convention']}", file=sys.stderr)
             for c in candidates:
+                if c.id in seen_ids:
+                    raise SystemExit(f"build_pool: two candidates named {c.id} ({c.files['normal']}); fix _id")
+                seen_ids.add(c.id)
                 if c.notes:
                     left_out.append({"id": c.id, "source": package, "reason": "; ".join(c.notes)})
                     continue
@@ -497,6 +511,7 @@ def main(argv: list[str] | None = None) -> int:
                 record = {
                     "id": c.id,
                     "family": family,
+                    "folder": f"{family}/{c.id}",
                     "source": {"debian_package": package, "version": version},
                     "original_files": c.files,
                     "licence": c.licence,
@@ -506,7 +521,8 @@ def main(argv: list[str] | None = None) -> int:
                     "phash": {"basecolor": f"{hashes[0]:016x}", "normal": f"{hashes[1]:016x}"},
                 }
                 pool.write_pbr_folder(pool.PoolMaterial(material.id, material.basecolor, material.normal,
-                                                        material.roughness, material.metallic, record), args.out)
+                                                        material.roughness, material.metallic, record),
+                                      args.out / family)
                 entries.append(record)
                 kept_hashes.append(hashes)
             mine = [i for i, e in enumerate(entries) if e["family"] == family]
@@ -522,7 +538,7 @@ def main(argv: list[str] | None = None) -> int:
                     if entries[i]["checks"]["green_sign_from"] == "family convention":
                         e = entries.pop(i)
                         kept_hashes.pop(i)
-                        shutil.rmtree(args.out / e["id"])
+                        shutil.rmtree(args.out / family / e["id"])
                         left_out.append({"id": e["id"], "source": package,
                                          "reason": "green sign undecided (integrability ratio "
                                                    f"{e['checks']['integrability_ratio_as_stored']}) in a family of mixed conventions"})

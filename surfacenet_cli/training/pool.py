@@ -73,6 +73,7 @@ __all__ = [
     "decode_normal",
     "normal_statistics",
     "integrability_ratio",
+    "slope_correlations",
     "perceptual_hash",
     "hamming",
     "material_hashes",
@@ -253,6 +254,31 @@ def integrability_ratio(normal: np.ndarray) -> float:
     if as_decoded <= 1e-20:
         return 1.0 if flipped <= 1e-20 else float("inf")
     return flipped / as_decoded
+
+
+def slope_correlations(normal: np.ndarray, height: np.ndarray) -> tuple[float, float]:
+    """Correlations of decoded normals' x and y with their height map's slopes ``(cx, cy)``.
+
+    ``normal``: ``(H, W, 3)`` as decoded (+Y up); ``height``: ``(H, W)`` or ``(H, W, 1)``, white =
+    high, same size. A normal leans against the slope: x goes with ``-dh/dx`` and y with
+    ``+dh/drow`` (rows grow downwards), so both are positive for a right reading, both negative
+    for an inverted relief (or a depth map), and of opposite signs for a wrong green sign (the
+    relative test of :func:`surfacenet_cli.training.materials.green_contradicts_height`).
+    """
+    h = np.asarray(height, dtype=np.float64)
+    h = h[..., 0] if h.ndim == 3 else h
+    n = np.asarray(normal, dtype=np.float64)
+    if h.shape != n.shape[:2]:
+        raise ValueError(f"height {h.shape} and normal {n.shape[:2]} sizes differ")
+    slope_x = -(np.roll(h, -1, axis=1) - np.roll(h, 1, axis=1))
+    slope_y = np.roll(h, -1, axis=0) - np.roll(h, 1, axis=0)
+
+    def corr(a: np.ndarray, b: np.ndarray) -> float:
+        a, b = a.ravel() - a.mean(), b.ravel() - b.mean()
+        denom = np.sqrt((a * a).sum() * (b * b).sum())
+        return float((a * b).sum() / denom) if denom > 0 else 0.0
+
+    return corr(n[..., 0], slope_x), corr(n[..., 1], slope_y)
 
 
 # ------------------------------------------------------------------------------- duplicates

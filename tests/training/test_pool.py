@@ -115,6 +115,19 @@ def test_integrability_tells_the_green_sign_of_a_height_field():
     assert green_contradicts_height(dx_normals, h)
 
 
+def test_slope_correlations_give_the_absolute_sign():
+    h, dx, drow = _height()
+    gl = _opengl_normals(dx, drow)
+    cx, cy = pool.slope_correlations(gl, h)
+    assert cx > 0.9 and cy > 0.9
+    cx, cy = pool.slope_correlations(gl * np.array([1.0, -1.0, 1.0]), h)  # wrong green sign
+    assert cx > 0.9 and cy < -0.9
+    cx, cy = pool.slope_correlations(gl, -h[..., None])  # a depth map: both negative
+    assert cx < -0.9 and cy < -0.9
+    with pytest.raises(ValueError, match="sizes differ"):
+        pool.slope_correlations(gl, h[:10])
+
+
 def test_integrability_of_a_flat_map_is_undecided():
     flat = np.zeros((16, 16, 3))
     flat[..., 2] = 1.0
