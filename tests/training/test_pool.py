@@ -274,3 +274,18 @@ def test_written_folder_loads_as_the_pbr_layout(tmp_path):
     np.testing.assert_allclose(loaded.maps["diffuse"][:32], 0.0, atol=1e-6)
     record = json.loads((folder / "material.json").read_text())
     assert record["normal_convention"] == "OpenGL (+Y)" and record["licence"] == "CC0-1.0"
+
+
+def test_a_family_folder_is_a_material_folder_source(tmp_path):
+    # What a ``material_folder`` training source does with data/pool/<family>: load_materials
+    # finds every folder and downscales to the source's max_size.
+    from surfacenet_cli.training.materials import load_materials
+
+    for seed in (5, 6):
+        colour, normal = _material(seed)
+        rough = np.full(colour.shape[:2] + (1,), 0.4, dtype=np.float32)
+        pool.write_pbr_folder(pool.PoolMaterial(f"fam__m{seed}", colour, normal.astype(np.float32), rough),
+                              tmp_path / "fam")
+    materials, skipped = load_materials(tmp_path / "fam", max_size=64)
+    assert skipped == [] and [m.name for m in materials] == ["fam__m5", "fam__m6"]
+    assert all(m.size == (64, 64) and m.layout == "pbr" for m in materials)
