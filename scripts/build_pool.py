@@ -16,12 +16,14 @@ Families (docs/material-pool.md has the conventions and the checks behind them):
 family          package                maps used
 ==============  =====================  =======================================================
 redeclipse      redeclipse-data        ``X`` / ``X_c`` / ``X_d`` colour, ``X_n`` normal,
-                                       ``X_z`` height (green check only); ``X_s`` (specular
+                                       ``X_z`` height (green-sign checks only); ``X_s`` (specular
                                        intensity) unused; roughness constant from the world
                                        shaders' Blinn-Phong exponent 32
-0ad             0ad-data               terrains (``art/terrains/**.xml``): baseTex, normTex;
+0ad_terrain     0ad-data               terrains (``art/terrains/**.xml``): baseTex, normTex;
                                        specTex unused; roughness constant from the terrain
                                        material's specular power (effectSettings[1], 15)
+0ad_model       0ad-data               the actors' textures (``art/actors/**.xml``) likewise,
+                                       specular power of the actor's material (mostly 50)
 supertuxkart    supertuxkart-data      ``materials.xml`` entries with a normal-map and a
                                        gloss-map: gloss R -> roughness through STK's exponent
                                        2^(10 g + 1), G -> metallic
