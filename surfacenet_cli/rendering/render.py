@@ -181,16 +181,28 @@ def _active(mask: torch.Tensor) -> torch.Tensor:
     return torch.nonzero(mask.any(dim=0), as_tuple=False).squeeze(1)
 
 
-def render(svbrdf: torch.Tensor, scene: Scene) -> torch.Tensor:
+def _check_points(points: torch.Tensor, svbrdf: torch.Tensor) -> None:
+    b, _, h, w = svbrdf.shape
+    if not ((points.dim() == 3 and points.shape == (2, h, w))
+            or (points.dim() == 4 and points.shape[1:] == (2, h, w) and points.shape[0] in (1, b))):
+        raise ValueError(f"points must be (2, {h}, {w}) or (B, 2, {h}, {w}), got {tuple(points.shape)}")
+
+
+def render(svbrdf: torch.Tensor, scene: Scene, points: torch.Tensor | None = None) -> torch.Tensor:
     """Render materials under scenes.
 
     Shape:
         svbrdf: ``(B, 10, H, W)`` maps in the conventional order and encoding (any float dtype;
         normals are renormalised, other maps clamped to [0, 1]).
         scene: a :class:`Scene` of batch ``B`` (on any device; moved to the maps' device).
+        points: where on the plane ``z = 0`` each pixel is, ``(2, H, W)`` or ``(B, 2, H, W)``
+            ``(x, y)`` in patch units; ``None``: the patch itself (:func:`surface_points`). A tile of
+            a larger material, the paper around it, or the texels a perspective photo sees.
         returns: ``(B, 3, H, W)`` linear radiance, float32 (float64 for float64 maps).
     """
     _check(svbrdf, scene)
+    if points is not None:
+        _check_points(points, svbrdf)
     with torch.autocast(svbrdf.device.type, enabled=False):
         # Half precisions are promoted to float32; float64 stays (gradcheck, references).
         work = torch.float64 if svbrdf.dtype == torch.float64 else torch.float32
@@ -203,9 +215,15 @@ def render(svbrdf: torch.Tensor, scene: Scene) -> torch.Tensor:
         rough = x[:, CHANNEL_SLICES["roughness"]].clamp(0.0, 1.0)
         alpha = roughness_to_alpha(rough).clamp_min(ALPHA_MIN)
         specular = x[:, CHANNEL_SLICES["specular"]].clamp(0.0, 1.0)
-        pts = surface_points(hgt, wid, device=dev, dtype=work)  # (3, H, W)
-        px, py = pts[0, :1, :], pts[1, :, :1]  # (1, W) columns, (H, 1) rows
-        wo = _unit(scene.camera[:, :, None, None] - pts[None], dim=1)  # (B, 3, H, W)
+        if points is None:
+            pts = surface_points(hgt, wid, device=dev, dtype=work)[None]  # (1, 3, H, W)
+            px, py = pts[0, 0, :1, :], pts[0, 1, :, :1]  # (1, W) columns, (H, 1) rows
+        else:
+            xy = points.to(device=dev, dtype=work)
+            xy = xy[None] if xy.dim() == 3 else xy
+            pts = torch.cat([xy, torch.zeros_like(xy[:, :1])], 1)  # (1 or B, 3, H, W)
+            px, py = xy[:, 0:1], xy[:, 1:2]  # (1 or B, 1, H, W)
+        wo = _unit(scene.camera[:, :, None, None] - pts, dim=1)  # (B, 3, H, W)
         n_wo = _dot1(normal, wo)
         n_v = n_wo.clamp_min(0.0)
         flat_n, flat_wo = normal.reshape(b, 3, -1), wo.reshape(b, 3, -1)
@@ -249,5 +267,6 @@ def render(svbrdf: torch.Tensor, scene: Scene) -> torch.Tensor:
 class Renderer(nn.Module):
     """``nn.Module`` wrapper of :func:`render` (no parameters)."""
 
-    def forward(self, svbrdf: torch.Tensor, scene: Scene) -> torch.Tensor:  # noqa: D102
-        return render(svbrdf, scene)
+    def forward(self, svbrdf: torch.Tensor, scene: Scene,
+                points: torch.Tensor | None = None) -> torch.Tensor:  # noqa: D102
+        return render(svbrdf, scene, points)
