@@ -38,7 +38,7 @@ $(STAMP): setup.cfg pyproject.toml tools/gltf/package.json tools/gltf/package-lo
 	$(PY) -m pip install --quiet --upgrade pip
 	# The CPU wheel of torch first, so that nothing below pulls a multi-GB CUDA build.
 	$(PY) -m pip install --quiet torch==2.13.0
-	$(PY) -m pip install --quiet -e '.[train,test]'
+	$(PY) -m pip install --quiet -e '.[train,fit,test]'
 	# The glTF validator of the material-file tests (they skip without node).
 	if command -v npm >/dev/null; then npm ci --prefix tools/gltf --no-audit --no-fund --silent; \
 	else echo "npm not found: the glTF validator tests will be skipped"; fi

@@ -110,6 +110,8 @@ _FLOAT_TYPES = (oiio.BASETYPE.HALF, oiio.BASETYPE.FLOAT, oiio.BASETYPE.DOUBLE)
 # buffers (zfile), and ".z", which is far more often a compressed file than an IFF image.
 _NOT_IMAGE_FORMATS = {"null", "term", "zfile"}
 _NOT_IMAGE_EXTENSIONS = {"z"}
+#: Extensions read through pillow-heif (an iPhone's photos are HEIC); OpenImageIO's wheels lack libheif.
+HEIF_EXTENSIONS = ("avif", "heic", "heif", "hif")
 
 
 # --- formats ----------------------------------------------------------------------------------------
@@ -173,12 +175,13 @@ def get_format(name: str) -> FileFormat:
 
 
 def list_readable_extensions() -> tuple[str, ...]:
-    """Lower-case file extensions (no dot) of the image formats this OpenImageIO build reads.
+    """Lower-case file extensions (no dot) of the image formats this OpenImageIO build reads, plus
+    HEIC/HEIF/AVIF (read through pillow-heif, :data:`HEIF_EXTENSIONS`).
 
     A file with another extension may still be readable (OIIO also tries every reader on the
     content); this list is what a folder scan looks for.
     """
-    exts = set()
+    exts = set(HEIF_EXTENSIONS)
     for entry in oiio.get_string_attribute("extension_list").split(";"):
         fmt, _, names = entry.partition(":")
         if fmt in _NOT_IMAGE_FORMATS:
@@ -396,6 +399,8 @@ def read_image(path: str | os.PathLike, *, max_pixels: int | None = None) -> np.
     """
     p = os.fspath(path)
     limit = max_pixels_limit(max_pixels)
+    if _is_heif(p):
+        return _read_heif(p, limit)
     inp = _open(p, limit)
     try:
         spec = inp.spec()
@@ -428,6 +433,74 @@ def read_image(path: str | os.PathLike, *, max_pixels: int | None = None) -> np.
     if bad:
         raise ImageReadError(f"{p}: contains {bad} NaN or infinite values")
     return np.ascontiguousarray(rgb, dtype=np.float32)
+
+
+def _is_heif(path: str) -> bool:
+    """A HEIF-family file: by extension, or by its ``ftyp`` box (a renamed iPhone photo)."""
+    if os.path.splitext(path)[1].lstrip(".").lower() in HEIF_EXTENSIONS:
+        return True
+    try:
+        with open(path, "rb") as f:
+            head = f.read(12)
+    except OSError:
+        return False
+    return head[4:8] == b"ftyp" and head[8:12] in (b"heic", b"heix", b"hevc", b"heim", b"heis", b"mif1", b"msf1",
+                                                   b"avif", b"avis")
+
+
+def _heif_image(path: str):
+    """The file opened by Pillow with pillow-heif's opener, or a one-line error naming what to install."""
+    _check_file(path)
+    try:
+        import pillow_heif
+        from PIL import Image
+    except ImportError:
+        raise ImageReadError(f"{path}: reading HEIC/HEIF photos needs pillow-heif: pip install pillow-heif") from None
+    pillow_heif.register_heif_opener()
+    try:
+        return Image.open(path)
+    except (OSError, ValueError, SyntaxError) as exc:
+        raise ImageReadError(f"{path}: not a readable HEIF image ({_one_line(str(exc))})") from None
+
+
+def _read_heif(path: str, limit: int) -> np.ndarray:
+    """:func:`read_image` for HEIC/HEIF/AVIF: 8-bit codes in the file's ICC colour space (Display P3 on an
+    iPhone), EXIF orientation applied."""
+    from PIL import ImageOps
+
+    image = _heif_image(path)
+    with image:
+        w, h = image.size
+        if w * h > limit:
+            raise ImageReadError(
+                f"{path}: {w}x{h} pixels is over the limit of {limit} pixels (raise it with --max-pixels or {MAX_PIXELS_ENV})"
+            )
+        if min(w, h) < MIN_SIDE:
+            raise ImageReadError(f"{path}: {w}x{h} pixels is too small; the minimum side is {MIN_SIDE} px")
+        icc = image.info.get("icc_profile")
+        try:
+            shown = ImageOps.exif_transpose(image)
+            codes = np.asarray(shown.convert("RGB"))
+        except (OSError, ValueError, SyntaxError) as exc:
+            raise ImageReadError(f"{path}: corrupt or truncated image ({_one_line(str(exc))})") from None
+    source = (colourspace_from_icc(bytes(icc)) if icc else None) or "sRGB"
+    return codes_to_linear_srgb(codes, source)
+
+
+def read_focal_length_35mm(path: str | os.PathLike) -> float | None:
+    """The photo's EXIF 35 mm-equivalent focal length (``FocalLengthIn35mmFilm``) in mm, or ``None``."""
+    p = os.fspath(path)
+    if _is_heif(p):
+        image = _heif_image(p)
+        with image:
+            value = image.getexif().get_ifd(0x8769).get(0xA405)
+        return float(value) if value else None
+    inp = _open(p)
+    try:
+        value = inp.spec().get_float_attribute("Exif:FocalLengthIn35mmFilm", 0.0)
+    finally:
+        inp.close()
+    return float(value) if value > 0 else None
 
 
 def read_pixels(path: str | os.PathLike) -> np.ndarray:
