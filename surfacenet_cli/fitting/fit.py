@@ -1,0 +1,377 @@
+"""The coarse-to-fine fit of the maps, the flash's power and the exposures to rectified flash photos.
+
+Model: photo ``k``'s linear value at a pixel is ``P · e_k · L_k(maps)``, with ``L_k`` the renderer's
+radiance under a unit flash at ``lights[k]`` seen from ``cameras[k]``, ``P`` the flash's power and
+``e_k`` the photo's exposure (``Σ log e_k`` is not fixed: the exposure prior holds them near 1
+where ``exposure_weight > 0``). Without paper samples the level of the albedos against ``P`` is
+not observable (doubling both albedos and halving ``P`` gives the same photos); the start prior
+and the start itself (the network's level) settle it. With paper samples of known albedo it is
+observed.
+
+Loop: levels from ``settings.coarsest`` pixels on the long side, doubling up to the maps' size. At
+each level the photos are area-averaged (:func:`.observations.downsample_observations`), the start
+too, and Adam runs on the per-map corrections (:class:`.parameters.OffsetField`, initialised from
+the coarser level's) and the gains. The photo loss is accumulated over chunks of at most
+``settings.chunk_pixels`` pixels (a photo, or a band of its rows), so memory does not grow with the
+number of photos. After the first level, a photo whose residual is far above the others' is left
+out, and that level is run again without it.
+
+Deterministic: no random draws; the same inputs and settings give the same maps (on one machine).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+
+import torch
+import torch.nn.functional as F
+
+from ..conventions import CHANNEL_SLICES, MAP_NAMES
+from ..rendering.point_light import render_point_light
+from ..rendering.render import surface_points
+from . import priors
+from .closed_form import solve_diffuse
+from .initial import GlobalStart, global_start
+from .observations import Observations, downsample_observations
+from .parameters import OffsetField, encode
+from .settings import FitSettings
+
+__all__ = ["FitResult", "level_sizes", "downsample_maps", "render_photos", "fit_gains", "fit_maps"]
+
+#: progress(done, total, loss): called after every Adam step.
+Progress = Callable[[int, int, float], None]
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """What a fit found.
+
+    Attributes:
+        maps: ``(1, 10, H, W)`` float32 fitted maps (conventions).
+        light_power: ``P``, the flash's radiant intensity in patch units (see the module docstring).
+        exposures: ``e_k`` per photo (1.0 for photos left out).
+        rmse_start: per photo, the sRGB RMSE of the start maps re-rendered (with their best gains).
+        rmse_fit: per photo, the same for the fitted maps (left-out photos included: their residual
+            says why).
+        excluded: per photo, whether it was left out of the fit.
+        iterations: Adam steps run, all levels together.
+        levels: the levels' sizes ``(h, w)``.
+        seconds: wall time.
+        search: what the global search chose (:mod:`.initial`), if it ran.
+    """
+
+    maps: torch.Tensor
+    light_power: float
+    exposures: list[float]
+    rmse_start: list[float]
+    rmse_fit: list[float]
+    excluded: list[bool]
+    iterations: int
+    levels: list[tuple[int, int]] = field(default_factory=list)
+    seconds: float = 0.0
+    search: GlobalStart | None = None
+
+
+def level_sizes(size: tuple[int, int], coarsest: int) -> list[tuple[int, int]]:
+    """Sizes of the pyramid, coarsest first: halvings of ``size`` while the long side stays ≥ ``coarsest``."""
+    h, w = size
+    out = [(h, w)]
+    while max(h, w) // 2 >= coarsest and min(h, w) // 2 >= 1:
+        h, w = max(1, round(h / 2)), max(1, round(w / 2))
+        out.append((h, w))
+    return out[::-1]
+
+
+def downsample_maps(maps: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """Area-average ``(B, 10, H, W)`` maps to ``size``; normals renormalised."""
+    if tuple(maps.shape[-2:]) == tuple(size):
+        return maps
+    out = F.adaptive_avg_pool2d(maps, size)
+    sl = CHANNEL_SLICES["normal"]
+    out[:, sl] = F.normalize(out[:, sl], dim=1)
+    return out
+
+
+def _bands(photos: int, h: int, w: int, budget: int) -> list[tuple[int, int]]:
+    """Row bands ``(start, stop)`` such that ``photos`` photos of a band hold at most ``budget`` pixels (one row at least)."""
+    rows = max(1, budget // max(1, w * photos))
+    return [(r, min(h, r + rows)) for r in range(0, h, rows)]
+
+
+def render_photos(maps: torch.Tensor, obs: Observations, gains: torch.Tensor, *, budget: int = 1 << 21,
+                  photos: list[int] | None = None) -> torch.Tensor:
+    """``(K, 3, H, W)`` linear predicted photos ``gain_k · L_k(maps)``, clipped to [0, 1], without gradients.
+
+    ``maps``: ``(1, 10, H, W)``; ``gains``: ``(K,)``; ``photos``: which of them (all by default).
+    """
+    k_all = list(range(obs.count)) if photos is None else photos
+    h, w = maps.shape[-2:]
+    pts = surface_points(h, w)[:2]
+    idx = torch.as_tensor(k_all, dtype=torch.long)
+    cams, lights, g = obs.cameras[idx], obs.lights[idx], gains[idx].reshape(-1, 1, 1, 1)
+    out = torch.empty(len(k_all), 3, h, w)
+    with torch.no_grad():
+        for r0, r1 in _bands(len(k_all), h, w, budget):
+            rad = render_point_light(maps[:, :, r0:r1], cams, lights, pts[:, r0:r1])
+            out[:, :, r0:r1] = (rad * g).clamp(0.0, 1.0)
+    return out
+
+
+def fit_gains(maps: torch.Tensor, obs: Observations, *, budget: int = 1 << 21) -> torch.Tensor:
+    """``(K,)`` the gain per photo that best matches ``maps`` re-rendered to it (least squares in linear light,
+    over its valid pixels; the paper samples instead when there are any)."""
+    h, w = maps.shape[-2:]
+    with torch.no_grad():
+        if obs.paper is not None:
+            paper = obs.paper
+            white = _paper_maps(paper.points.shape[-1], paper.albedo)
+            rad = render_point_light(white, obs.cameras, obs.lights, paper.points)
+            num = (rad * paper.values * paper.valid).sum((1, 2, 3))
+            den = (rad * rad * paper.valid).sum((1, 2, 3))
+        else:
+            pts = surface_points(h, w)[:2]
+            num = torch.zeros(obs.count, dtype=torch.float64)
+            den = torch.zeros(obs.count, dtype=torch.float64)
+            for r0, r1 in _bands(obs.count, h, w, budget):
+                rad = render_point_light(maps[:, :, r0:r1], obs.cameras, obs.lights, pts[:, r0:r1])
+                valid = obs.valid[:, :, r0:r1]
+                num += (rad * obs.photos[:, :, r0:r1] * valid).sum((1, 2, 3)).double()
+                den += (rad * rad * valid).sum((1, 2, 3)).double()
+        gains = torch.where(den > 0, num / den.clamp_min(1e-30), torch.ones_like(num)).float()
+    return gains.clamp_min(1e-8)
+
+
+def _paper_maps(m: int, albedo: float) -> torch.Tensor:
+    """``(1, 10, 1, m)`` a Lambertian white of ``albedo`` (specular 0, flat)."""
+    white = torch.zeros(1, 10, 1, m)
+    white[:, CHANNEL_SLICES["diffuse"]] = albedo
+    white[:, CHANNEL_SLICES["normal"].start + 2] = 1.0
+    white[:, CHANNEL_SLICES["roughness"]] = 1.0
+    return white
+
+
+class _Gains(torch.nn.Module):
+    """``log P`` and ``log e_k``."""
+
+    def __init__(self, initial: torch.Tensor) -> None:
+        super().__init__()
+        logs = torch.log(initial.clamp_min(1e-8))
+        self.log_power = torch.nn.Parameter(logs.mean().reshape(()).clone())
+        self.log_exposure = torch.nn.Parameter((logs - logs.mean()).clone())
+
+    def gains(self) -> torch.Tensor:
+        return torch.exp(self.log_power + self.log_exposure)
+
+
+def _residuals(maps: torch.Tensor, obs: Observations, srgb: torch.Tensor, gains: torch.Tensor,
+               budget: int, valid: torch.Tensor | None = None) -> list[float]:
+    pred = render_photos(maps, obs, gains, budget=budget)
+    mask = obs.valid if valid is None else valid
+    return [float(v) for v in priors.per_photo_rmse(pred, srgb, mask)]
+
+
+def _outliers(rmse: list[float], active: list[int], ratio: float, floor: float) -> list[int]:
+    """Photos of ``active`` whose residual is ``ratio`` times the median of the others' and ``floor`` above it."""
+    if ratio <= 0 or len(active) < 3:
+        return []
+    out = []
+    for k in active:
+        others = sorted(rmse[j] for j in active if j != k)
+        median = others[len(others) // 2] if len(others) % 2 else 0.5 * (others[len(others) // 2 - 1] + others[len(others) // 2])
+        if rmse[k] > ratio * median and rmse[k] > median + floor:
+            out.append(k)
+    # Never leave fewer than two photos.
+    return out if len(active) - len(out) >= 2 else []
+
+
+def _prior(maps: torch.Tensor, start: torch.Tensor, field_: OffsetField, gains: _Gains, settings: FitSettings,
+           active: list[int]) -> torch.Tensor:
+    """The weighted priors (:mod:`.priors`) of one level's maps and field."""
+    prior = maps.new_zeros(())
+    for name in MAP_NAMES:
+        weight = settings.start_weight.get(name, 0.0)
+        if weight > 0:
+            prior = prior + weight * priors.start_prior(maps, start, name)
+        weight = settings.smooth_weight.get(name, 0.0)
+        if weight > 0 and name in field_.offsets:
+            prior = prior + weight * priors.smoothness(field_.offsets[name])
+    if settings.exposure_weight > 0:
+        prior = prior + settings.exposure_weight * priors.exposure_prior(gains.log_exposure[active])
+    return prior
+
+
+def _run_level(field_: OffsetField, gains: _Gains, start: torch.Tensor, obs: Observations, srgb: torch.Tensor,
+               settings: FitSettings, iterations: int, active: list[int], progress: Callable[[float], None]) -> None:
+    """Adam on one level (in place)."""
+    groups = [{"params": [p], "lr": settings.lr.get(name, 0.05)} for name, p in field_.offsets.items()]
+    groups.append({"params": [gains.log_power, gains.log_exposure], "lr": settings.lr.get("gain", 0.05)})
+    opt = torch.optim.Adam(groups)
+    enc = encode(start)
+    h, w = obs.size
+    pts = surface_points(h, w)[:2]
+    idx = torch.as_tensor(active, dtype=torch.long)
+    cams, lights, photo_srgb, valid = obs.cameras[idx], obs.lights[idx], srgb[idx], obs.valid[idx]
+    bands = _bands(len(active), h, w, settings.chunk_pixels)
+    count = float(valid.sum() * 3)
+    paper = obs.paper
+    paper_maps = None if paper is None else _paper_maps(paper.points.shape[-1], paper.albedo)
+    paper_count = 0.0 if paper is None else float(sum(paper.valid[k].sum() for k in active) * 3)
+    for _ in range(iterations):
+        opt.zero_grad(set_to_none=True)
+        maps = field_.maps(enc)
+        g = gains.gains()
+        g_active = g[idx].reshape(-1, 1, 1, 1)
+        total = 0.0
+        # One leaf per band: a gradient into a slice of one big leaf would cost a map-sized
+        # zero-fill and add per band.
+        grads = []
+        for r0, r1 in bands:
+            band = maps[:, :, r0:r1].detach().requires_grad_(True)
+            rad = render_point_light(band, cams, lights, pts[:, r0:r1])
+            part, _ = priors.photo_loss(rad * g_active, photo_srgb[:, :, r0:r1], valid[:, :, r0:r1])
+            part = part / max(count, 1.0)
+            part.backward(retain_graph=True)
+            grads.append(band.grad)
+            total += float(part.detach())
+        prior = _prior(maps, start, field_, gains, settings, active)
+        if paper is not None and paper_count > 0:
+            rad = render_point_light(paper_maps, cams, lights, paper.points)
+            part, _ = priors.photo_loss(rad * g_active, _srgb_of(paper.values[idx]), paper.valid[idx])
+            prior = prior + part / paper_count
+        (maps * torch.cat(grads, 2)).sum().add(prior).backward()
+        opt.step()
+        progress(total + float(prior.detach()))
+
+
+def _srgb_of(x: torch.Tensor) -> torch.Tensor:
+    from ..rendering.photo import linear_to_srgb
+
+    return linear_to_srgb(x.clamp(0.0, 1.0))
+
+
+@dataclass
+class _State:
+    """One hypothesis being fitted: its start, gains, photos in use, and the field of its last level."""
+
+    start: torch.Tensor
+    gains: _Gains
+    active: list[int]
+    excluded: list[bool]
+    field: OffsetField | None = None
+    loss: float = float("inf")
+
+
+def _run_levels(state: _State, obs: Observations, sizes: list[tuple[int, int]], plan: list[int], first: int,
+                stop: int, settings: FitSettings, step: Callable[[float], None], initial: torch.Tensor) -> None:
+    """Levels ``first`` to ``stop - 1`` on ``state`` (in place); ``state.loss``: the photo loss after the last one."""
+    level = first
+    while level < stop:
+        size = sizes[level]
+        obs_l = downsample_observations(obs, size)
+        start_l = downsample_maps(state.start, size)
+        srgb = _srgb_of(obs_l.photos)
+        caps = dict(settings.caps)
+        if level < settings.normal_first_level:
+            caps["normal"] = 0  # the levels first: normals that move early explain a highlight with relief
+        current = OffsetField(size, caps, previous=state.field, normal_as_height=settings.normal_as_height)
+        _run_level(current, state.gains, start_l, obs_l, srgb, settings, plan[level], state.active, step)
+        with torch.no_grad():
+            maps = current.maps(encode(start_l)).detach()
+            pred = render_photos(maps, obs_l, state.gains.gains().detach(), budget=settings.chunk_pixels)
+        if level == 0:
+            rmse = [float(v) for v in priors.per_photo_rmse(pred, srgb, obs_l.valid)]
+            drop = _outliers(rmse, state.active, settings.outlier_ratio, settings.outlier_floor)
+            if drop:
+                for k in drop:
+                    state.excluded[k] = True
+                state.active = [k for k in state.active if k not in drop]
+                state.gains = _Gains(initial)  # the first level again, without them
+                continue
+        idx = torch.as_tensor(state.active, dtype=torch.long)
+        total, count = priors.photo_loss(pred[idx], srgb[idx], obs_l.valid[idx])
+        with torch.no_grad():
+            # The objective the level minimised: photo loss and priors (a race is won on both).
+            prior = _prior(maps, start_l, current, state.gains, settings, state.active)
+        state.loss = float(total / count.clamp_min(1.0)) + float(prior)
+        state.field = current
+        level += 1
+
+
+def fit_maps(obs: Observations, start: torch.Tensor, settings: FitSettings, *,
+             progress: Progress | None = None) -> FitResult:
+    """Fit maps, flash power and exposures to ``obs``, from ``start``.
+
+    Args:
+        obs: rectified photos, validity, cameras and lights (:class:`.observations.Observations`).
+        start: ``(1, 10, H, W)`` maps at the photos' size (the network's, usually).
+        settings: :func:`.settings.settings_for` the number of photos, or custom.
+        progress: called with ``(done, total, loss)`` after every step.
+
+    Returns:
+        A :class:`FitResult`.
+    """
+    t0 = time.perf_counter()
+    if start.dim() != 4 or start.shape[0] != 1 or tuple(start.shape[-2:]) != obs.size:
+        raise ValueError(f"start must be (1, 10, {obs.size[0]}, {obs.size[1]}), got {tuple(start.shape)}")
+    start = start.float()
+    srgb_full = _srgb_of(obs.photos)
+    sizes = level_sizes(obs.size, settings.coarsest)
+    finest = sizes[-1]
+    # Levels above max_fit_side are not iterated: the diffuse is solved there in closed form.
+    sizes = [s for s in sizes if max(s) <= settings.max_fit_side] or sizes[:1]
+    plan = [max(settings.min_iterations, round(settings.iterations * settings.decay ** i)) for i in range(len(sizes))]
+    total_steps = sum(plan)
+    done = 0
+
+    def step(loss: float) -> None:
+        nonlocal done
+        done += 1
+        if progress is not None:
+            progress(done, max(total_steps, done), loss)
+
+    initial = fit_gains(start, obs, budget=settings.chunk_pixels)
+    # The start's residual with its own best gains (not the paper's): how well the start alone re-renders.
+    own = initial if obs.paper is None else fit_gains(start, replace(obs, paper=None), budget=settings.chunk_pixels)
+    rmse_start = _residuals(start, obs, srgb_full, own, settings.chunk_pixels)
+    hypotheses = [_State(start, _Gains(initial), list(range(obs.count)), [False] * obs.count)]
+    search = None
+    if settings.global_search:
+        coarse = downsample_observations(obs, sizes[0])
+        search = global_start(start, downsample_maps(start, sizes[0]), coarse, initial, fixed_gains=obs.paper is not None)
+        if search.roughness is not None or search.specular is not None:
+            # The searched levels race the start's through the coarse levels, normals free: a glossy
+            # bumpy material seen with the start's (flat) normals can look like a rough metal.
+            hypotheses.insert(0, _State(search.maps, _Gains(search.gains), list(range(obs.count)),
+                                        [False] * obs.count))
+    race = min(len(sizes), max(1, settings.normal_first_level + 1))
+    if len(hypotheses) > 1:
+        total_steps += sum(plan[:race])
+    for state in hypotheses:
+        _run_levels(state, obs, sizes, plan, 0, race, settings, step, initial)
+    state = min(hypotheses, key=lambda st: st.loss)
+    if search is not None and state is not hypotheses[0]:
+        search = replace(search, kept=False)
+    _run_levels(state, obs, sizes, plan, race, len(sizes), settings, step, initial)
+    start, gains, excluded, field_ = state.start, state.gains, state.excluded, state.field
+    assert field_ is not None
+    with torch.no_grad():
+        if tuple(field_.size) != tuple(finest):
+            field_ = OffsetField(finest, settings.caps, previous=field_, normal_as_height=settings.normal_as_height)
+        maps = field_.maps(encode(start)).detach()
+        g = gains.gains().detach()
+        if tuple(sizes[-1]) != tuple(finest):
+            idx = [k for k in range(obs.count) if not excluded[k]]
+            maps[:, CHANNEL_SLICES["diffuse"]] = solve_diffuse(maps, obs.select(idx), g[idx],
+                                                               budget=settings.chunk_pixels)
+        # Left-out photos get their own best gain: their residual then says how far off they are.
+        for k in range(obs.count):
+            if excluded[k]:
+                g[k] = fit_gains(maps, obs.select([k]), budget=settings.chunk_pixels)[0]
+    rmse_fit = _residuals(maps, obs, srgb_full, g, settings.chunk_pixels)
+    power = float(torch.exp(gains.log_power.detach()))
+    exposures = [float(g[k]) / power for k in range(obs.count)]
+    return FitResult(maps=maps, light_power=power, exposures=exposures, rmse_start=rmse_start, rmse_fit=rmse_fit,
+                     excluded=excluded, iterations=done, levels=sizes, seconds=time.perf_counter() - t0,
+                     search=search)
