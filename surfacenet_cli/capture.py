@@ -114,6 +114,7 @@ __all__ = [
     "output_folders",
     "remove_interrupted_writes",
     "tile_settings",
+    "write_outputs",
     "pass_grids",
     "estimate_maps",
     "capture_image",
@@ -158,6 +159,9 @@ class CaptureOptions:
         light: for models with light channels: ``auto`` finds the photo's flash
             (:func:`surfacenet_cli.light.estimate_flash`), ``none`` tells the model the light is
             unknown (for photos under other light, or when the estimate is wrong).
+        refine: refine the network's maps against the photo (:mod:`surfacenet_cli.refine`; needs
+            torch, the ``[fit]`` extra, and a flash photo). A photo that shows the printed marker
+            sheet is fitted as a one-photo ``capture-set`` instead (its maps are the window's).
     """
 
     maps: tuple[str, ...] = MAP_NAMES
@@ -174,6 +178,7 @@ class CaptureOptions:
     materials: tuple[str, ...] = ()
     scales: tuple[int, ...] = (1,)
     light: str = "auto"
+    refine: bool = False
 
 
 @dataclass(frozen=True)
@@ -193,6 +198,8 @@ class CaptureRecord:
         flash: where the model was told the flash is, ``{x, y, height, confidence}`` in pixels
             (:class:`surfacenet_cli.light.FlashEstimate`); ``None`` when no flash was found or
             the model takes no light channels.
+        refine: with ``--refine``: ``{flash_from, rmse_start, rmse, iterations, seconds}`` (the
+            photo's re-render RMSE with the network's maps and with the refined ones).
     """
 
     input: str
@@ -205,6 +212,7 @@ class CaptureRecord:
     tiles: int = 0
     scales: tuple[int, ...] = (1,)
     flash: Mapping[str, float] | None = None
+    refine: Mapping[str, Any] | None = None
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -218,6 +226,7 @@ class CaptureRecord:
             "tiles": self.tiles,
             "scales": list(self.scales),
             "flash": None if self.flash is None else dict(self.flash),
+            "refine": None if self.refine is None else dict(self.refine),
         }
 
 
@@ -588,15 +597,18 @@ def _check_writable(folder: Path, source: str) -> None:
         raise ImageWriteError(f"{source}: output folder {folder} is not writable")
 
 
-def _write_all(maps: Mapping[str, np.ndarray], outputs: Mapping[str, PlannedOutput], options: CaptureOptions,
-               metadata: Mapping[str, Any], map_metadata: Mapping[str, Mapping[str, Any]] | None = None,
-               *, stem: str = "") -> None:
+def write_outputs(maps: Mapping[str, np.ndarray], outputs: Mapping[str, PlannedOutput], options: CaptureOptions,
+                  metadata: Mapping[str, Any], map_metadata: Mapping[str, Mapping[str, Any]] | None = None,
+                  *, stem: str = "", extra_files: Mapping[Path, str] | None = None) -> None:
     """Write every output to a hidden temporary file, then rename them all; on failure remove the temps.
 
     ``map_metadata``: extra attributes of single maps (the height's scale), over ``metadata``.
     ``stem``: the material name of material files (the photo's stem).
+    ``extra_files``: text files written in the same all-or-nothing batch (``capture-set``'s ``fit.json``).
     """
     targets = {key: out.path for key, out in outputs.items()}
+    texts = {f"file:{path}": (Path(path), text) for path, text in (extra_files or {}).items()}
+    targets.update({key: path for key, (path, _) in texts.items()})
     textures = _material_textures(outputs)
     for target in targets.values():
         # Checked before anything is written: a rename onto a folder would fail half-way.
@@ -607,6 +619,9 @@ def _write_all(maps: Mapping[str, np.ndarray], outputs: Mapping[str, PlannedOutp
         for name, target in targets.items():
             temp = Path(temp_path(target, "partial"))
             temps[name] = temp
+            if name in texts:
+                temp.write_text(texts[name][1], encoding="utf-8")
+                continue
             planned = outputs[name]
             try:
                 if planned.material is not None:
@@ -817,16 +832,34 @@ def capture_image(
 
     image = read_image(entry.path, max_pixels=options.max_pixels)
     height, width = image.shape[:2]
+    refining = None
+    if options.refine:
+        # Imported here: only --refine needs torch (the capture path stays numpy-only).
+        from .refine import flash_for_refine, sheet_in_photo
+
+        if sheet_in_photo(image):
+            return _refine_with_sheet(entry, generator, options, start)
+        refining = (np.array(image), flash_for_refine(image, entry.source))
     flash = None
     if generator.contract.input.light_channels and options.light == "auto":
-        flash = estimate_flash(image)
+        flash = refining[1] if refining is not None else estimate_flash(image)
+    wanted = MAP_NAMES if refining is not None else model_maps_for(all_maps(options))
     try:
-        model_maps, grid = estimate_maps(generator, image, maps=model_maps_for(all_maps(options)), tile=options.tile,
+        model_maps, grid = estimate_maps(generator, image, maps=wanted, tile=options.tile,
                                          overlap=options.overlap, batch=options.batch, seamless=options.seamless,
                                          flips=options.flips, scales=options.scales, on_tile=on_tile, flash=flash)
     except ModelError as exc:
         raise ModelError(f"{exc} (on {entry.source})") from None
     del image
+    refined = None
+    if refining is not None:
+        from .refine import refine_maps
+
+        result = refine_maps(refining[0], model_maps, refining[1])
+        del refining
+        model_maps = result.maps
+        refined = {"flash_from": "estimate", "rmse_start": round(result.rmse_start, 5), "rmse": round(result.rmse, 5),
+                   "iterations": result.iterations, "seconds": round(result.seconds, 3)}
     maps, map_metadata = derive_maps(model_maps, all_maps(options), seamless=options.seamless)
     del model_maps
     metadata = {
@@ -849,8 +882,24 @@ def capture_image(
     if generator.contract.input.light_channels:
         found = None if flash is None else {k: round(float(v), 2) for k, v in dataclasses.asdict(flash).items()}
         metadata["flash"] = "none" if found is None else ",".join(f"{k}={v}" for k, v in found.items())
-    _write_all(maps, planned, options, metadata, map_metadata, stem=entry.path.stem)
+    if refined is not None:
+        metadata["refine"] = f"rmse {refined['rmse_start']} -> {refined['rmse']} (flash: {refined['flash_from']})"
+    write_outputs(maps, planned, options, metadata, map_metadata, stem=entry.path.stem)
     return CaptureRecord(entry.source, "ok", outputs, time.perf_counter() - start,
                          width=width, height=height, tiles=sum(g.count for g in grids), scales=options.scales,
-                         flash=found)
+                         flash=found, refine=refined)
+
+
+def _refine_with_sheet(entry: InputEntry, generator: Generator, options: CaptureOptions, start: float) -> CaptureRecord:
+    """``--refine`` on a photo of the marker sheet: a one-photo ``capture-set`` named by the photo's stem."""
+    from .capture_set import SetOptions, capture_set
+
+    out = options if options.output_dir is not None else dataclasses.replace(options, output_dir=entry.path.parent)
+    record = capture_set([entry.path], generator, SetOptions(output=out, name=entry.path.stem))
+    fit = record.fit
+    height, width = fit["resolution"]
+    return CaptureRecord(entry.source, "ok", dict(record.outputs), time.perf_counter() - start,
+                         width=width, height=height, scales=options.scales,
+                         refine={"flash_from": "marker-sheet", "rmse_start": fit["rmse_start"], "rmse": fit["rmse"],
+                                 "iterations": fit["iterations"], "seconds": fit["seconds"]})
 

@@ -16,6 +16,10 @@ from .commands import import_for_command
 #: command name -> "module:attribute" of its click command.
 COMMANDS: dict[str, tuple[str, str]] = {
     "capture": ("surfacenet_cli.commands.capture:capture", "Photo(s) in, SVBRDF maps out (ONNX, no torch)."),
+    "capture-set": ("surfacenet_cli.commands.capture_set:capture_set",
+                    "Several flash photos of one surface in, fitted maps out (needs [fit])."),
+    "marker-sheet": ("surfacenet_cli.commands.marker_sheet:marker_sheet",
+                     "Write the printable marker sheet for capture-set."),
     "render": ("surfacenet_cli.commands.render:render", "Relight a material; write a contact sheet."),
     "eval": ("surfacenet_cli.commands.evaluate:evaluate", "Paper metrics of a model or of predicted maps."),
     "synth": ("surfacenet_cli.commands.synth:synth", "Write random procedural materials."),

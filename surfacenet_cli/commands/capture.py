@@ -106,6 +106,10 @@ def _one_line(source: str, message: str) -> str:
               help="For models that take the flash's position (light channels): auto finds the flash in "
                    "each photo from its highlight and falloff; none tells the model the light is unknown "
                    "(photos under daylight or lamps, or when --json shows a wrong flash). Other models ignore it.")
+@click.option("--refine", is_flag=True,
+              help="Refine the network's maps against the photo itself (needs a flash photo and the [fit] extra): "
+                   "the diffuse follows the photo, the roughness and specular levels are corrected, the normals "
+                   "stay the network's. A photo of the marker sheet is fitted as a one-photo capture-set.")
 @click.option("--skip-existing", is_flag=True,
               help="Skip a photo whose requested maps all exist (resume a batch). Default: replace them.")
 @click.option("--shard", callback=_shard_option, metavar="I/N",
@@ -120,7 +124,8 @@ def _one_line(source: str, message: str) -> str:
 @click.option("-q", "--quiet", is_flag=True, help="No progress bars (errors are still printed).")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON record per input on stdout.")
 def capture(paths, output_dir, recursive, maps, workflow, materials, fmt, model, tile, overlap, batch, flips, scales,
-            light, skip_existing, shard, threads, seamless, normal_convention, max_pixels, quiet, as_json) -> None:
+            light, refine, skip_existing, shard, threads, seamless, normal_convention, max_pixels, quiet,
+            as_json) -> None:
     """Estimate diffuse, normal, roughness and specular maps from photos of flat surfaces.
 
     PATH is an image file, a folder of images, or - to read paths from stdin (one per line).
@@ -170,7 +175,7 @@ def capture(paths, output_dir, recursive, maps, workflow, materials, fmt, model,
     options = CaptureOptions(maps=select_maps(maps, workflow), fmt=fmt, output_dir=output_dir, tile=tile, overlap=overlap,
                              batch=batch, flips=int(flips), seamless=seamless, normal_convention=normal_convention,
                              max_pixels=max_pixels, skip_existing=skip_existing, materials=materials, scales=scales,
-                             light=light)
+                             light=light, refine=refine)
     try:
         check_options(options)
     except InputError as exc:
@@ -188,6 +193,10 @@ def capture(paths, output_dir, recursive, maps, workflow, materials, fmt, model,
     try:
         model_path, _ = resolve_model_path(model)
         generator = load_generator(model_path, threads=threads or None)
+        if refine:
+            from ..capture_set import require_fit
+
+            require_fit()  # torch missing: say so once, before any photo
     except SurfaceNetError as exc:
         fail_all(str(exc))
     try:
