@@ -68,6 +68,8 @@ lint: install
 bench: install
 	$(PY) benchmarks/bench_capture.py --model $(MODEL) $(if $(BENCH_BASELINE),--model $(BENCH_BASELINE))
 	$(PY) benchmarks/bench_synth.py
+	# capture-set of 5 photos at 1024² and capture --refine of a 2048² photo: time and peak memory
+	$(PY) benchmarks/bench_fit.py
 
 train: install
 	@if [ -f $(RUN)/last.pt ]; then set -x; $(BIN)/surfacenet train --resume $(RUN)/last.pt $(TRAIN_ARGS); \
@@ -87,7 +89,7 @@ fidelity: install
 	$(BIN)/surfacenet fidelity --data $(DATA)/des19
 
 eval: install
-	$(BIN)/surfacenet eval --model $(MODEL) --split configs/split.json --data $(DATA) --lighting all --bars --json-out eval.json
+	$(BIN)/surfacenet eval --model $(MODEL) --split configs/split.json --data $(DATA) --lighting all --bars --photo-sets --json-out eval.json
 
 # Headless Chromium for the browser test of `surfacenet view` (Debian's package; needs root or
 # sudo). Without it that test is skipped and says so.

@@ -76,11 +76,15 @@ def _write_json_atomically(path: Path, doc: dict) -> None:
               help="Also write each sample's input photo as {name}.png here (in {lighting}/ with --lighting both or all), "
                    "to run capture on them and compare with --predictions. Without --model or --predictions, "
                    "only writes the photos.")
+@click.option("--photo-sets", "photo_sets", is_flag=True,
+              help="Also shoot each material as a photo set (5 flash photos given, 4 held back, rectified) and "
+                   "report capture-set's fit, capture --refine, the network alone and the trivial maps: their maps "
+                   "and their relighting of the held-back flashes (needs a model).")
 @click.option("--json-out", "json_out", type=click.Path(dir_okay=False, path_type=Path),
               help="Write every number (per sample and means) to this JSON file.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
 def evaluate(data, split, subset, inputs, model, predictions, lighting, seed, size, tile, overlap, flips, threads,
-             no_msssim, bars, save_inputs, json_out, quiet) -> None:
+             no_msssim, bars, save_inputs, photo_sets, json_out, quiet) -> None:
     """RMSE per map and of 5 flash renderings, MS-SSIM per map, beside the trivial baseline
     (flat normal, photo as diffuse, roughness 0.5, specular 0.04).
 
@@ -156,11 +160,21 @@ def evaluate(data, split, subset, inputs, model, predictions, lighting, seed, si
 
         if predict is None:
             return
+        set_report = None
+        if photo_sets:
+            if model is None and predictions is not None:
+                raise click.UsageError("--photo-sets runs the network on its own photos: give --model, not --predictions")
+            set_report = _photo_sets(E, generator, data, split, subset, seed, size, tile, overlap, quiet, warn)
         results = []
         for i, report in enumerate(reports):
             if i:
                 click.echo("")
             click.echo(E.format_table(report))
+        if set_report is not None:
+            from ..fitting.evaluation import format_photo_set_table
+
+            click.echo("")
+            click.echo(format_photo_set_table(set_report))
         if bars:
             click.echo("")
             for report in reports:
@@ -185,9 +199,29 @@ def evaluate(data, split, subset, inputs, model, predictions, lighting, seed, si
                 ],
                 "warnings": warnings_seen,
             }
+            if set_report is not None:
+                doc["photo_sets"] = set_report.to_json()
             _write_json_atomically(json_out, doc)
     except SurfaceNetError as exc:
         click.echo(f"error: {exc}", err=True)
         sys.exit(1)
     if bars and not all(r.passed for r in results):
         sys.exit(1)
+
+
+def _photo_sets(E, generator, data, split, subset, seed, size, tile, overlap, quiet, warn):
+    """The photo-set part (:mod:`surfacenet_cli.fitting.evaluation`) on the split's materials."""
+    import numpy as np
+    from tqdm import tqdm
+
+    from ..fitting.evaluation import evaluate_photo_sets
+
+    samples = E.build_eval_set(data, split=split, subset=subset, lighting="flash", seed=seed, size=size, on_skip=warn)
+    materials = [(s.name, s.group, E.maps_tensor(E.resize_maps(s.maps, (size, size)))) for s in samples]
+
+    def network(photo: np.ndarray):
+        return E.maps_tensor(E.predict_maps(generator, photo, tile=tile, overlap=overlap))
+
+    show = not quiet and sys.stderr.isatty()
+    with tqdm(total=len(materials), desc="photo sets", unit="material", disable=not show, file=sys.stderr) as bar:
+        return evaluate_photo_sets(materials, network, seed=seed, on_item=lambda done, total: bar.update(done - bar.n))

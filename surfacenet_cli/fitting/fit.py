@@ -4,9 +4,9 @@ Model: photo ``k``'s linear value at a pixel is ``P · e_k · L_k(maps)``, with 
 radiance under a unit flash at ``lights[k]`` seen from ``cameras[k]``, ``P`` the flash's power and
 ``e_k`` the photo's exposure (``Σ log e_k`` is not fixed: the exposure prior holds them near 1
 where ``exposure_weight > 0``). Without paper samples the level of the albedos against ``P`` is
-not observable (doubling both albedos and halving ``P`` gives the same photos); the start prior
-and the start itself (the network's level) settle it. With paper samples of known albedo it is
-observed.
+not observable (doubling both albedos and halving ``P`` gives the same photos): ``P`` is then held
+at the gain that fits the start (or the level search's choice), so the maps keep the start's level;
+a single photo's exposure is held too. With paper samples of known albedo it is observed and fitted.
 
 Loop: levels from ``settings.coarsest`` pixels on the long side, doubling up to the maps' size. At
 each level the photos are area-averaged (:func:`.observations.downsample_observations`), the start
@@ -40,6 +40,8 @@ from .settings import FitSettings
 
 __all__ = ["FitResult", "level_sizes", "downsample_maps", "render_photos", "fit_gains", "fit_maps"]
 
+#: A metal hypothesis must beat the others' objective by this share to win the race (see fit_maps).
+METAL_MARGIN = 0.1
 #: progress(done, total, loss): called after every Adam step.
 Progress = Callable[[int, int, float], None]
 
@@ -120,8 +122,8 @@ def render_photos(maps: torch.Tensor, obs: Observations, gains: torch.Tensor, *,
 
 
 def fit_gains(maps: torch.Tensor, obs: Observations, *, budget: int = 1 << 21) -> torch.Tensor:
-    """``(K,)`` the gain per photo that best matches ``maps`` re-rendered to it (least squares in linear light,
-    over its valid pixels; the paper samples instead when there are any)."""
+    """``(K,)`` the gain per photo that best matches ``maps`` re-rendered to it: the median ratio of photo to
+    render over its valid pixels, or, with paper samples, their least-squares gain (known albedo, no gloss)."""
     h, w = maps.shape[-2:]
     with torch.no_grad():
         if obs.paper is not None:
@@ -131,14 +133,21 @@ def fit_gains(maps: torch.Tensor, obs: Observations, *, budget: int = 1 << 21) -
             num = (rad * paper.values * paper.valid).sum((1, 2, 3))
             den = (rad * rad * paper.valid).sum((1, 2, 3))
         else:
+            # The median ratio of photo to render, not least squares: a glossy highlight (often wrong in
+            # a start's maps) would dominate a sum of squares and set every other pixel's level.
             pts = surface_points(h, w)[:2]
-            num = torch.zeros(obs.count, dtype=torch.float64)
-            den = torch.zeros(obs.count, dtype=torch.float64)
+            stride = max(1, int((h * w / 250_000) ** 0.5))
+            ratios: list[list[torch.Tensor]] = [[] for _ in range(obs.count)]
             for r0, r1 in _bands(obs.count, h, w, budget):
                 rad = render_point_light(maps[:, :, r0:r1], obs.cameras, obs.lights, pts[:, r0:r1])
-                valid = obs.valid[:, :, r0:r1]
-                num += (rad * obs.photos[:, :, r0:r1] * valid).sum((1, 2, 3)).double()
-                den += (rad * rad * valid).sum((1, 2, 3)).double()
+                y = obs.photos[:, :, r0:r1]
+                use = (obs.valid[:, :, r0:r1] > 0) & (rad > 1e-6) & (y > 1e-4)
+                ratio = y / rad.clamp_min(1e-6)
+                for k in range(obs.count):
+                    ratios[k].append(ratio[k][use[k].expand_as(ratio[k])][::stride])
+            values = [torch.cat(r) for r in ratios]
+            num = torch.stack([v.median() if v.numel() else torch.tensor(1.0) for v in values]).double()
+            den = torch.ones_like(num)
         gains = torch.where(den > 0, num / den.clamp_min(1e-30), torch.ones_like(num)).float()
     return gains.clamp_min(1e-8)
 
@@ -206,7 +215,14 @@ def _run_level(field_: OffsetField, gains: _Gains, start: torch.Tensor, obs: Obs
                settings: FitSettings, iterations: int, active: list[int], progress: Callable[[float], None]) -> None:
     """Adam on one level (in place)."""
     groups = [{"params": [p], "lr": settings.lr.get(name, 0.05)} for name, p in field_.offsets.items()]
-    groups.append({"params": [gains.log_power, gains.log_exposure], "lr": settings.lr.get("gain", 0.05)})
+    # The gauge: without paper samples the albedos' level against the flash's power is not observed (see
+    # the module docstring), so the power stays where the start's (or the search's) maps put it, and with
+    # one photo its exposure too; otherwise Adam would wander along that direction.
+    free = [gains.log_exposure] if len(active) > 1 else []
+    if obs.paper is not None:
+        free.append(gains.log_power)
+    if free:
+        groups.append({"params": free, "lr": settings.lr.get("gain", 0.05)})
     opt = torch.optim.Adam(groups)
     enc = encode(start)
     h, w = obs.size
@@ -261,6 +277,7 @@ class _State:
     excluded: list[bool]
     field: OffsetField | None = None
     loss: float = float("inf")
+    metal: bool = False
 
 
 def _run_levels(state: _State, obs: Observations, sizes: list[tuple[int, int]], plan: list[int], first: int,
@@ -273,7 +290,7 @@ def _run_levels(state: _State, obs: Observations, sizes: list[tuple[int, int]], 
         start_l = downsample_maps(state.start, size)
         srgb = _srgb_of(obs_l.photos)
         caps = dict(settings.caps)
-        if level < settings.normal_first_level:
+        if level < settings.normal_first_level and level < len(sizes) - 1:
             caps["normal"] = 0  # the levels first: normals that move early explain a highlight with relief
         current = OffsetField(size, caps, previous=state.field, normal_as_height=settings.normal_as_height)
         _run_level(current, state.gains, start_l, obs_l, srgb, settings, plan[level], state.active, step)
@@ -339,18 +356,29 @@ def fit_maps(obs: Observations, start: torch.Tensor, settings: FitSettings, *,
     search = None
     if settings.global_search:
         coarse = downsample_observations(obs, sizes[0])
-        search = global_start(start, downsample_maps(start, sizes[0]), coarse, initial, fixed_gains=obs.paper is not None)
-        if search.roughness is not None or search.specular is not None:
+        # One photo: its gain stays the start's (the level gauge; see the module docstring).
+        search = global_start(start, downsample_maps(start, sizes[0]), coarse, initial,
+                              fixed_gains=obs.paper is not None or obs.count == 1)
+        if search.roughness is None and search.specular is None:
+            pass
+        elif settings.caps.get("normal", 0) <= 0:
+            # Nothing to race for when the normals stay the start's (one photo): the search decides.
+            hypotheses = [_State(search.maps, _Gains(search.gains), list(range(obs.count)), [False] * obs.count)]
+        else:
             # The searched levels race the start's through the coarse levels, normals free: a glossy
             # bumpy material seen with the start's (flat) normals can look like a rough metal.
             hypotheses.insert(0, _State(search.maps, _Gains(search.gains), list(range(obs.count)),
-                                        [False] * obs.count))
+                                        [False] * obs.count, metal=search.is_metal))
+            if search.alternative is not None:
+                alt = search.alternative
+                hypotheses.insert(1, _State(alt.maps, _Gains(alt.gains), list(range(obs.count)), [False] * obs.count))
     race = min(len(sizes), max(1, settings.normal_first_level + 1))
-    if len(hypotheses) > 1:
-        total_steps += sum(plan[:race])
+    total_steps += (len(hypotheses) - 1) * sum(plan[:race])
     for state in hypotheses:
         _run_levels(state, obs, sizes, plan, 0, race, settings, step, initial)
-    state = min(hypotheses, key=lambda st: st.loss)
+    # Without an exposure reference a black glossy dielectric and a dark metal differ only by the gain
+    # (F0 0.04 at 12x the gain of F0 0.5): a metal must win by a margin (Occam).
+    state = min(hypotheses, key=lambda st: st.loss * (1.0 + METAL_MARGIN * st.metal))
     if search is not None and state is not hypotheses[0]:
         search = replace(search, kept=False)
     _run_levels(state, obs, sizes, plan, race, len(sizes), settings, step, initial)

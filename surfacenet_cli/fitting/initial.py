@@ -56,6 +56,7 @@ class GlobalStart:
         loss: its photo loss; ``start_loss``: the start's own (both at the search's level).
         kept: whether the fit went on from these levels (they race the start's through the coarse
             levels, :func:`surfacenet_cli.fitting.fit.fit_maps`).
+        alternative: when a metal won, the best dielectric's levels, which race too.
     """
 
     maps: torch.Tensor
@@ -65,6 +66,12 @@ class GlobalStart:
     loss: float
     start_loss: float
     kept: bool = True
+    alternative: GlobalStart | None = None
+
+    @property
+    def is_metal(self) -> bool:
+        """A metal's F0 was chosen (tinted, or grey above :data:`METAL_F0`)."""
+        return self.specular is not None and (isinstance(self.specular, tuple) or self.specular > METAL_F0)
 
 
 def _logit(x: torch.Tensor) -> torch.Tensor:
@@ -108,6 +115,16 @@ def _solve(maps: torch.Tensor, obs: Observations, gains: torch.Tensor, fixed_gai
     return diffuse, g, float(total / count.clamp_min(1.0))
 
 
+def _levelled(start: torch.Tensor, start_diffuse: torch.Tensor, rough, spec, tint: torch.Tensor,
+              diffuse: torch.Tensor) -> torch.Tensor:
+    """The full-resolution start with the chosen levels; its diffuse scaled per channel to the closed-form
+    solution's mean (``start_diffuse`` and ``diffuse``: the coarse start's and the solution)."""
+    out = _with_levels(start, rough, spec, tint)
+    ratio = (diffuse.mean((0, 2, 3)) / start_diffuse.mean((0, 2, 3)).clamp_min(1e-4)).clamp(0.2, 5.0)
+    out[:, CHANNEL_SLICES["diffuse"]] = (out[:, CHANNEL_SLICES["diffuse"]] * ratio.view(1, 3, 1, 1)).clamp(0.0, 1.0)
+    return out
+
+
 def global_start(start: torch.Tensor, start_coarse: torch.Tensor, obs: Observations, gains: torch.Tensor, *,
                  fixed_gains: bool) -> GlobalStart:
     """Search the roughness and specular levels (see the module docstring).
@@ -127,6 +144,7 @@ def global_start(start: torch.Tensor, start_coarse: torch.Tensor, obs: Observati
         base_loss = None
         best = None
         dielectrics: dict = {}
+        best_dielectric = None
         candidates = itertools.product(ROUGHNESS_LEVELS, (*SPECULAR_LEVELS, *(("tinted", t) for t in TINTED_LEVELS)))
         for rough, spec in candidates:
             maps = _with_levels(start_coarse, rough, spec, tint)
@@ -142,6 +160,8 @@ def global_start(start: torch.Tensor, start_coarse: torch.Tensor, obs: Observati
                 continue
             if best is None or loss < best[0]:
                 best = (loss, rough, spec, diffuse, g)
+            if not metal and (best_dielectric is None or loss < best_dielectric[0]):
+                best_dielectric = (loss, rough, spec, diffuse, g)
             if spec == 0.04:
                 dielectrics[rough] = (loss, diffuse, g)
         loss, rough, spec, diffuse, g = best
@@ -150,10 +170,14 @@ def global_start(start: torch.Tensor, start_coarse: torch.Tensor, obs: Observati
         # specular, whose spatial noise the photos cannot confirm.
         if spec is None and dielectric is not None and dielectric[0] <= loss * (1 + DIELECTRIC_TIE):
             loss, spec, diffuse, g = dielectric[0], 0.04, dielectric[1], dielectric[2]
-        out = _with_levels(start, rough, spec, tint)
-        # The diffuse level per channel follows the closed-form solution (the start keeps its pattern).
-        ratio = (diffuse.mean((0, 2, 3)) / d.mean((0, 2, 3)).clamp_min(1e-4)).clamp(0.2, 5.0)
-        out[:, CHANNEL_SLICES["diffuse"]] = (out[:, CHANNEL_SLICES["diffuse"]] * ratio.view(1, 3, 1, 1)).clamp(0.0, 1.0)
         if base_loss is not None and base_loss <= loss:
             return GlobalStart(start, gains, None, None, base_loss, base_loss)
-        return GlobalStart(out, g, rough, spec, loss, base_loss if base_loss is not None else loss)
+        alternative = None
+        is_metal = spec is not None and (isinstance(spec, tuple) or spec > METAL_F0)
+        if is_metal and best_dielectric is not None:
+            # A dark glossy dielectric can pass for a metal at this level: the best dielectric races it.
+            d_loss, d_rough, d_spec, d_diffuse, d_g = best_dielectric
+            alternative = GlobalStart(_levelled(start, d, d_rough, d_spec, tint, d_diffuse), d_g, d_rough, d_spec,
+                                      d_loss, base_loss if base_loss is not None else d_loss)
+        return GlobalStart(_levelled(start, d, rough, spec, tint, diffuse), g, rough, spec, loss,
+                           base_loss if base_loss is not None else loss, alternative=alternative)

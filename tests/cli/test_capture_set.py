@@ -177,3 +177,53 @@ def test_capture_set_without_torch_names_the_extra(run_cli, tmp_path):
     proc = run_cli("capture-set", str(photo), "-o", str(tmp_path / "out"), env={"PYTHONPATH": str(blocker)})
     assert proc.returncode == 1
     assert "pip install 'surfacenet[fit]'" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_refine_follows_a_flash_photo(tmp_path):
+    """--refine on a rendered flash photo: its re-render error drops; a photo without a flash is refused, the
+    rest of the batch goes on."""
+    g = torch.Generator().manual_seed(5)
+    poses = S.Poses(torch.tensor([[0.2, -0.1, 3.0]]), torch.tensor([[0.2, -0.1, 3.0]]))
+    plain = _material(96)
+    plain[:, 0:3] = torch.tensor([0.5, 0.35, 0.25]).view(1, 3, 1, 1)  # a painted board: the falloff shows the flash
+    photos, _ = S.shoot_rectified(plain, poses, generator=g)
+    _save(tmp_path / "flash.png", photos[0].permute(1, 2, 0).numpy())
+    _save(tmp_path / "flat.png", np.full((96, 96, 3), 0.45))
+    result = _run("capture", tmp_path / "flash.png", tmp_path / "flat.png", "-o", tmp_path / "out", "--refine", "--json",
+                  "-q")
+    assert result.exit_code == 1
+    records = {Path(r["input"]).name: r for r in map(json.loads, result.stdout.strip().splitlines())}
+    ok = records["flash.png"]
+    assert ok["status"] == "ok" and ok["refine"]["flash_from"] == "estimate"
+    assert ok["refine"]["rmse"] < 0.5 * ok["refine"]["rmse_start"]
+    assert (tmp_path / "out" / "flash_diffuse.png").is_file()
+    bad = records["flat.png"]
+    assert bad["status"] == "error" and "--refine needs a photo taken with the flash on" in bad["error"]
+    assert not (tmp_path / "out" / "flat_diffuse.png").exists()
+
+
+def test_refine_of_a_marker_sheet_photo_is_a_one_photo_set(sheet_set, tmp_path):
+    folder, _ = sheet_set
+    photo = sorted(folder.glob("*.png"))[0]
+    result = _run("capture", photo, "-o", tmp_path / "out", "--refine", "--json", "-q")
+    assert result.exit_code == 0, result.output
+    record = json.loads(result.stdout.strip().splitlines()[-1])
+    assert record["refine"]["flash_from"] == "marker-sheet"
+    fit = json.loads((tmp_path / "out" / f"{photo.stem}.fit.json").read_text())
+    assert len(fit["photos"]) == 1 and fit["geometry"] == "marker-sheet"
+    assert (tmp_path / "out" / f"{photo.stem}_normal.png").is_file()
+
+
+def test_refine_without_torch_names_the_extra(run_cli, tmp_path):
+    blocker = tmp_path / "site"
+    blocker.mkdir()
+    (blocker / "sitecustomize.py").write_text(
+        "import sys\nclass _Block:\n    def find_spec(self, name, path=None, target=None):\n"
+        "        if name == 'torch' or name.startswith('torch.'):\n"
+        "            raise ImportError('No module named ' + repr(name), name=name)\n"
+        "sys.meta_path.insert(0, _Block())\n")
+    photo = tmp_path / "p.png"
+    _save(photo, np.full((64, 64, 3), 0.5))
+    proc = run_cli("capture", str(photo), "-o", str(tmp_path / "out"), "--refine", env={"PYTHONPATH": str(blocker)})
+    assert proc.returncode == 1
+    assert "pip install 'surfacenet[fit]'" in proc.stderr and "Traceback" not in proc.stderr

@@ -6,7 +6,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from conftest import bumpy_material  # noqa: E402
+from fitting_helpers import bumpy_material  # noqa: E402
 
 from surfacenet_cli.conventions import CHANNEL_SLICES  # noqa: E402
 from surfacenet_cli.fitting import fit as FT  # noqa: E402
