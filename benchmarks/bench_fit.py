@@ -1,7 +1,7 @@
 """Fitting benchmark: wall time and peak memory of ``capture-set`` on a 5-photo set and of ``capture --refine``.
 
 Targets (issue 28, on 2 cores): a 5-photo set at 1024² in at most 3 min; one 2048² photo refined in at
-most 2 min; photos up to 2048² within 4 GB.
+most 2 min; photos up to 2048² within 4 GB (a 5-photo set at 2048² is run for its memory).
 
 * **set**: a procedural material (``surfacenet_cli.training.procedural``, planks, 1024²) shot as 5
   rectified flash photos from phone poses (:func:`surfacenet_cli.fitting.synthetic.draw_poses`),
@@ -10,8 +10,8 @@ most 2 min; photos up to 2048² within 4 GB.
 * **refine**: one 2048² flash photo of the same family; ``surfacenet capture PHOTO --refine``
   beside plain ``surfacenet capture PHOTO`` (the network alone), each in a fresh subprocess.
 
-Peak memory is the child's ``ru_maxrss`` (``os.wait4``): interpreter, torch, onnxruntime, the photos
-and the fit. Run on a quiet machine (training paused): the numbers are wall-clock.
+Peak memory is the child's ``VmHWM`` (its resident high-water mark): interpreter, torch, onnxruntime,
+the photos and the fit. Run on a quiet machine (training paused): the numbers are wall-clock.
 
 Usage::
 
@@ -44,7 +44,7 @@ def _material(size: int, seed: int):
     from surfacenet_cli.training.procedural.material import generate_material, to_svbrdf_array
 
     maps = to_svbrdf_array(generate_material(seed, size, "planks"))
-    return torch.from_numpy(np.ascontiguousarray(np.moveaxis(maps, -1, 0)))[None].float()
+    return torch.from_numpy(np.ascontiguousarray(maps))[None].float()  # (10, H, W) channels-first already
 
 
 def _save_png(path: Path, srgb) -> None:
@@ -84,17 +84,29 @@ def make_flash_photo(path: Path, size: int) -> None:
 
 
 def run(args: list[str], threads: int) -> tuple[float, float, str]:
-    """``surfacenet ARGS`` in a fresh subprocess: (wall seconds, peak RSS MB, stderr)."""
+    """``surfacenet ARGS`` in a fresh subprocess: (wall seconds, peak RSS MB, stderr).
+
+    The peak is the child's ``VmHWM`` (``/proc/PID/status``), read until it exits: ``ru_maxrss`` of a
+    forked child also counts the parent's pages from before the exec."""
     env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
     t0 = time.perf_counter()
     proc = subprocess.Popen([sys.executable, "-m", "surfacenet_cli", *args], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, env=env, cwd=REPO, text=True)
-    _, status, usage = os.wait4(proc.pid, 0)
+    peak = 0.0
+    status_file = Path(f"/proc/{proc.pid}/status")
+    while proc.poll() is None:
+        try:
+            for line in status_file.read_text().splitlines():
+                if line.startswith("VmHWM:"):
+                    peak = max(peak, float(line.split()[1]) / 1024.0)
+        except OSError:
+            pass
+        time.sleep(0.05)
     wall = time.perf_counter() - t0
     out, err = proc.stdout.read(), proc.stderr.read()
-    if os.waitstatus_to_exitcode(status) != 0:
+    if proc.returncode != 0:
         raise SystemExit(f"bench_fit: surfacenet {' '.join(args)} failed:\n{err}{out}")
-    return wall, usage.ru_maxrss / 1024.0, err
+    return wall, peak, err
 
 
 def main() -> None:
@@ -102,6 +114,8 @@ def main() -> None:
     parser.add_argument("--set-size", type=int, default=1024)
     parser.add_argument("--refine-size", type=int, default=2048)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--big-set", type=int, default=2048, help="also a 5-photo set of this size, for its memory "
+                                                                  "(0: skip)")
     args = parser.parse_args()
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -114,6 +128,14 @@ def main() -> None:
         rows.append(("capture-set, 5 photos", f"{args.set_size}²", wall, rss, SET_LIMIT_S,
                      f"{fit['iterations']} steps, fit {fit['seconds']:.0f} s, rmse {fit['rmse_start']:.4f} -> "
                      f"{fit['rmse']:.4f}"))
+        if args.big_set:
+            big = tmp / "big"
+            big.mkdir()
+            make_set(big, args.big_set)
+            wall, rss, _ = run(["capture-set", str(big), "-o", str(tmp / "big_out"), "-q"], args.threads)
+            fit = json.loads((tmp / "big_out" / "big.fit.json").read_text())["fit"]
+            rows.append(("capture-set, 5 photos", f"{args.big_set}²", wall, rss, math.nan,
+                         f"{fit['iterations']} steps, fit {fit['seconds']:.0f} s (memory target only)"))
         photo = tmp / "flash.png"
         make_flash_photo(photo, args.refine_size)
         wall_plain, rss_plain, _ = run(["capture", str(photo), "-o", str(tmp / "plain"), "-q"], args.threads)

@@ -73,7 +73,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(2)
     truth_np = to_svbrdf_array(generate_material(args.seed, 384, args.family))
-    truth = torch.from_numpy(np.ascontiguousarray(np.moveaxis(truth_np, -1, 0)))[None].float()
+    truth = torch.from_numpy(np.ascontiguousarray(truth_np))[None].float()  # (10, H, W) already
     sheet = default_sheet()
     cams = sp.draw_phone_cameras(5, rng=np.random.default_rng(args.seed), width=1200, height=900,
                                  flash_offset_mm=(8.0, 0.0))

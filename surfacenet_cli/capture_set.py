@@ -25,6 +25,7 @@ progress goes through callbacks. torch is imported only by step 4 (the ``[fit]``
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -447,7 +448,11 @@ def capture_set(paths: Sequence[str | os.PathLike], generator, options: SetOptio
     with torch.no_grad():
         obs = _observations(photoset)
         start_t = _maps_tensor(start)
+    # The photos live on in obs only (2048² photos are 48 MB each, twice over otherwise).
+    photoset = dataclasses.replace(photoset, photos=())
+    del start
     result = fit_mod.fit_maps(obs, start_t, settings, progress=on_step)
+    del obs
     fitted = _maps_dict(result.maps)
     maps, map_metadata = derive_maps({k: v for k, v in fitted.items() if k in model_maps_for(all_maps(out))},
                                      all_maps(out))

@@ -103,7 +103,7 @@ class PhotoSet:
 
     @property
     def size(self) -> tuple[int, int]:
-        return self.photos[0].shape[:2]
+        return self.valid[0].shape[:2]
 
     def patch_scale(self) -> float:
         """Patch units per cm: the window spans ``[-1, 1]``, so ``2 / size_cm``."""

@@ -174,11 +174,33 @@ class _Gains(torch.nn.Module):
         return torch.exp(self.log_power + self.log_exposure)
 
 
+def _photo_scores(maps: torch.Tensor, obs: Observations, srgb: torch.Tensor, gains: torch.Tensor,
+                  budget: int) -> tuple[list[float], list[float], list[float]]:
+    """Per photo: the sRGB RMSE, the photo loss's sum and its count (:func:`.priors.photo_loss`), rendered a
+    band at a time (no photo-sized stack of renders)."""
+    h, w = maps.shape[-2:]
+    pts = surface_points(h, w)[:2]
+    rmse, sums, counts = [], [], []
+    with torch.no_grad():
+        for k in range(obs.count):
+            sq = total = count = 0.0
+            for r0, r1 in _bands(1, h, w, budget):
+                rad = render_point_light(maps[:, :, r0:r1], obs.cameras[k:k + 1], obs.lights[k:k + 1], pts[:, r0:r1])
+                pred = (rad * gains[k]).clamp(0.0, 1.0)
+                target, valid = srgb[k:k + 1, :, r0:r1], obs.valid[k:k + 1, :, r0:r1]
+                sq += float((((priors._srgb(pred) - target) ** 2) * valid).sum())
+                part, n = priors.photo_loss(pred, target, valid)
+                total += float(part)
+                count += float(n)
+            rmse.append((sq / max(count, 1.0)) ** 0.5)
+            sums.append(total)
+            counts.append(count)
+    return rmse, sums, counts
+
+
 def _residuals(maps: torch.Tensor, obs: Observations, srgb: torch.Tensor, gains: torch.Tensor,
-               budget: int, valid: torch.Tensor | None = None) -> list[float]:
-    pred = render_photos(maps, obs, gains, budget=budget)
-    mask = obs.valid if valid is None else valid
-    return [float(v) for v in priors.per_photo_rmse(pred, srgb, mask)]
+               budget: int) -> list[float]:
+    return _photo_scores(maps, obs, srgb, gains, budget)[0]
 
 
 def _outliers(rmse: list[float], active: list[int], ratio: float, floor: float) -> list[int]:
@@ -228,7 +250,11 @@ def _run_level(field_: OffsetField, gains: _Gains, start: torch.Tensor, obs: Obs
     h, w = obs.size
     pts = surface_points(h, w)[:2]
     idx = torch.as_tensor(active, dtype=torch.long)
-    cams, lights, photo_srgb, valid = obs.cameras[idx], obs.lights[idx], srgb[idx], obs.valid[idx]
+    if active == list(range(obs.count)):
+        # Views, not copies: at 2048² the photos' sRGB and validity are hundreds of MB.
+        cams, lights, photo_srgb, valid = obs.cameras, obs.lights, srgb, obs.valid
+    else:
+        cams, lights, photo_srgb, valid = obs.cameras[idx], obs.lights[idx], srgb[idx], obs.valid[idx]
     bands = _bands(len(active), h, w, settings.chunk_pixels)
     count = float(valid.sum() * 3)
     paper = obs.paper
@@ -281,38 +307,42 @@ class _State:
 
 
 def _run_levels(state: _State, obs: Observations, sizes: list[tuple[int, int]], plan: list[int], first: int,
-                stop: int, settings: FitSettings, step: Callable[[float], None], initial: torch.Tensor) -> None:
+                stop: int, settings: FitSettings, step: Callable[[float], None], initial: torch.Tensor,
+                srgb_full: torch.Tensor) -> None:
     """Levels ``first`` to ``stop - 1`` on ``state`` (in place); ``state.loss``: the photo loss after the last one."""
     level = first
     while level < stop:
         size = sizes[level]
         obs_l = downsample_observations(obs, size)
         start_l = downsample_maps(state.start, size)
-        srgb = _srgb_of(obs_l.photos)
+        srgb = srgb_full if tuple(size) == obs.size else _srgb_of(obs_l.photos)
         caps = dict(settings.caps)
         if level < settings.normal_first_level and level < len(sizes) - 1:
             caps["normal"] = 0  # the levels first: normals that move early explain a highlight with relief
-        current = OffsetField(size, caps, previous=state.field, normal_as_height=settings.normal_as_height)
+        previous = state.field
+        current = OffsetField(size, caps, previous=previous, normal_as_height=settings.normal_as_height)
         _run_level(current, state.gains, start_l, obs_l, srgb, settings, plan[level], state.active, step)
+        state.field = current
+        if level > 0 and level >= settings.normal_first_level + 1:
+            level += 1
+            continue  # past the race: nothing is scored (the finest levels are the costly ones)
         with torch.no_grad():
             maps = current.maps(encode(start_l)).detach()
-            pred = render_photos(maps, obs_l, state.gains.gains().detach(), budget=settings.chunk_pixels)
+            rmse, sums, counts = _photo_scores(maps, obs_l, srgb, state.gains.gains().detach(), settings.chunk_pixels)
         if level == 0:
-            rmse = [float(v) for v in priors.per_photo_rmse(pred, srgb, obs_l.valid)]
             drop = _outliers(rmse, state.active, settings.outlier_ratio, settings.outlier_floor)
             if drop:
                 for k in drop:
                     state.excluded[k] = True
                 state.active = [k for k in state.active if k not in drop]
                 state.gains = _Gains(initial)  # the first level again, without them
+                state.field = previous
                 continue
-        idx = torch.as_tensor(state.active, dtype=torch.long)
-        total, count = priors.photo_loss(pred[idx], srgb[idx], obs_l.valid[idx])
         with torch.no_grad():
             # The objective the level minimised: photo loss and priors (a race is won on both).
             prior = _prior(maps, start_l, current, state.gains, settings, state.active)
-        state.loss = float(total / count.clamp_min(1.0)) + float(prior)
-        state.field = current
+        photo = sum(sums[k] for k in state.active) / max(sum(counts[k] for k in state.active), 1.0)
+        state.loss = photo + float(prior)
         level += 1
 
 
@@ -375,13 +405,13 @@ def fit_maps(obs: Observations, start: torch.Tensor, settings: FitSettings, *,
     race = min(len(sizes), max(1, settings.normal_first_level + 1))
     total_steps += (len(hypotheses) - 1) * sum(plan[:race])
     for state in hypotheses:
-        _run_levels(state, obs, sizes, plan, 0, race, settings, step, initial)
+        _run_levels(state, obs, sizes, plan, 0, race, settings, step, initial, srgb_full)
     # Without an exposure reference a black glossy dielectric and a dark metal differ only by the gain
     # (F0 0.04 at 12x the gain of F0 0.5): a metal must win by a margin (Occam).
     state = min(hypotheses, key=lambda st: st.loss * (1.0 + METAL_MARGIN * st.metal))
     if search is not None and state is not hypotheses[0]:
         search = replace(search, kept=False)
-    _run_levels(state, obs, sizes, plan, race, len(sizes), settings, step, initial)
+    _run_levels(state, obs, sizes, plan, race, len(sizes), settings, step, initial, srgb_full)
     start, gains, excluded, field_ = state.start, state.gains, state.excluded, state.field
     assert field_ is not None
     with torch.no_grad():

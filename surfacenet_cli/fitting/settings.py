@@ -67,7 +67,7 @@ class FitSettings:
         {"diffuse": 0.05, "normal": 0.03, "roughness": 0.05, "specular": 0.05, "gain": 0.05}))
     outlier_ratio: float = 2.5
     outlier_floor: float = 0.03
-    chunk_pixels: int = 1 << 21
+    chunk_pixels: int = 1 << 20
     max_fit_side: int = FULL
     global_search: bool = True
     normal_as_height: bool = True
