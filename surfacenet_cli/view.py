@@ -233,11 +233,17 @@ def read_fit(path: str | os.PathLike) -> tuple[float, list[dict[str, Any]]]:
     Schema (other keys anywhere are ignored)::
 
         {"size_cm": s,                      # the material's width in cm, > 0
+         "light": {"power_cm2": p},         # optional: capture-set's flash power (see below)
          "photos": [{"file": "IMG_1.jpg",   # relative to the record's folder, or absolute
                      "camera_cm": [x, y, z], "light_cm": [x, y, z],
                      "exposure": e,         # optional, > 0, default 1
                      "excluded": false,     # optional, default false
                      "fov_deg": f}, ...]}   # optional, vertical, in (0, 180)
+
+    With ``light.power_cm2`` (capture-set's model: ``photo_linear = exposure · power_cm2 · BRDF ·
+    cos θ / d_cm²``) each photo's ``exposure`` is returned in the page's convention instead (a
+    white Lambertian facing the light renders as ``exposure``): ``exposure · power_cm2 / (π ·
+    d_cm²)``, so that the render of a photo's view has the fitted flash's brightness.
 
     Returns:
         ``(size_cm, photos)``; each photo a dict with exactly the keys above (defaults filled in,
@@ -257,6 +263,12 @@ def read_fit(path: str | os.PathLike) -> tuple[float, list[dict[str, Any]]]:
     photos = doc.get("photos")
     if not isinstance(photos, list) or not photos:
         raise InputError(f"{path}: photos must be a non-empty list")
+    power = None
+    light = doc.get("light")
+    if isinstance(light, dict) and "power_cm2" in light:
+        power = light["power_cm2"]
+        if not _number(power) or power <= 0:
+            raise InputError(f"{path}: light.power_cm2 must be a positive number, got {power!r}")
     out = []
     for k, photo in enumerate(photos):
         where = f"{path}: photos[{k}]"
@@ -282,6 +294,9 @@ def read_fit(path: str | os.PathLike) -> tuple[float, list[dict[str, Any]]]:
             raise InputError(f"{where}.fov_deg must be a number in (0, 180), got {fov!r}")
         if record["camera_cm"][2] <= 0:
             raise InputError(f"{where}.camera_cm must have z > 0 (in front of the material)")
+        if power is not None:
+            distance2 = sum(v * v for v in record["light_cm"])
+            exposure = exposure * power / (math.pi * max(distance2, 1e-12))
         record.update(exposure=float(exposure), excluded=excluded, fov_deg=None if fov is None else float(fov))
         out.append(record)
     return float(size_cm), out

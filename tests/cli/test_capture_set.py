@@ -15,6 +15,7 @@ pytest.importorskip("cv2")
 
 from PIL import Image  # noqa: E402
 
+from surfacenet_cli import view as view_module  # noqa: E402
 from surfacenet_cli.cli import main  # noqa: E402
 from surfacenet_cli.fitting import sheet_photos as sp  # noqa: E402
 from surfacenet_cli.fitting import synthetic as S  # noqa: E402
@@ -80,6 +81,15 @@ def test_a_marker_set_gives_maps_and_a_fit_record(sheet_set, tmp_path):
     record = json.loads(result.stdout.strip().splitlines()[-1])
     assert record["status"] == "ok" and record["outputs"]["fit"].endswith(".fit.json")
     assert not [p for p in out.iterdir() if p.name.startswith(".")]
+    # surfacenet view reads the set: every photo, from its fitted camera, at the fitted flash's level
+    # (a white facing the flash renders as exposure * power / (pi d^2): about the paper's photo value).
+    material = view_module.resolve_material(out / name)
+    assert [p.name for p in material.photos] == [Path(p["file"]).name for p in fit["photos"]]
+    for p, v in zip(fit["photos"], material.photos, strict=True):
+        assert v.camera == pytest.approx(tuple(c / 12.0 for c in p["camera_cm"]))
+        d2 = sum(c * c for c in p["light_cm"])
+        assert v.exposure == pytest.approx(p["exposure"] * fit["light"]["power_cm2"] / (math.pi * d2))
+        assert 0.3 < v.exposure < 3.0
 
 
 def test_a_photo_without_the_sheet_is_left_out_and_said_so(sheet_set, tmp_path):

@@ -205,6 +205,23 @@ def test_capture_set_record_gives_the_photos_cameras_and_lights(tmp_path, fake_b
     assert second["camera"] == pytest.approx([0.5, -0.25, 1.5])
 
 
+def test_a_fitted_flash_power_sets_the_renders_brightness(tmp_path):
+    # capture-set's model: photo = exposure * power_cm2 * (albedo / pi) * cos / d_cm^2. The page's
+    # light (intensity exposure_page * pi * d_widths^2, decay 2) gives a white Lambertian facing it
+    # exposure_page, so a white facing the flash at d_cm renders as exposure * power_cm2 / (pi * d_cm^2).
+    record = {"size_cm": 12.0, "light": {"power_cm2": 900.0, "model": "..."}, "photos": [
+        {"file": "a.png", "camera_cm": [0, 0, 30], "light_cm": [0, 0, 30], "exposure": 0.8},
+        {"file": "b.png", "camera_cm": [3, 4, 25], "light_cm": [3.8, 4, 25], "exposure": 1.25}]}
+    (tmp_path / "s.fit.json").write_text(json.dumps(record))
+    _, photos = view_module.read_fit(tmp_path / "s.fit.json")
+    assert photos[0]["exposure"] == pytest.approx(0.8 * 900.0 / (math.pi * 900.0))
+    assert photos[1]["exposure"] == pytest.approx(1.25 * 900.0 / (math.pi * (3.8 ** 2 + 16 + 625)))
+    record["light"]["power_cm2"] = -1
+    (tmp_path / "s.fit.json").write_text(json.dumps(record))
+    with pytest.raises(view_module.InputError, match="light.power_cm2 must be a positive number"):
+        view_module.read_fit(tmp_path / "s.fit.json")
+
+
 def test_lambertian_exposure_matches_a_photo_rendered_by_the_inverse_square_law():
     # A 6 x 4 material under a light 0.3 widths up over (0.1, -0.05): each pixel centre's
     # irradiance from intensity pi * d^2, cosine over distance squared, computed point by point.
