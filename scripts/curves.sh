@@ -18,6 +18,19 @@ shift
 # Validation every 500 steps (3,000 samples at batch 6) gives a curve point every few minutes.
 common=(--preset compact-cpu --set validation.every=500 -q)
 
+# compact-cpu's sources plus the pool's four families (weights by family size; 256 px in memory:
+# 1.2 GiB), as one JSON value without spaces (the candidate's arguments are split on spaces).
+pool_sources() {
+  local pool=$PWD/data/pool
+  printf '%s' '[{"type":"procedural","weight":1.0,"pool_size":48,"refresh_every":2,"resolution":256},' \
+    '{"type":"material_folder","path":"pbr","split":"pbr","weight":0.6},' \
+    '{"type":"deschaintre","path":"des19/gt","input_path":"des19/input","split":"des19","weight":0.4,"authors_share":0.5,"stored_photo_share":0.3},' \
+    "{\"type\":\"material_folder\",\"path\":\"$pool/redeclipse\",\"weight\":0.4,\"max_size\":256}," \
+    "{\"type\":\"material_folder\",\"path\":\"$pool/0ad_terrain\",\"weight\":0.2,\"max_size\":256}," \
+    "{\"type\":\"material_folder\",\"path\":\"$pool/0ad_model\",\"weight\":0.15,\"max_size\":256}," \
+    "{\"type\":\"material_folder\",\"path\":\"$pool/supertuxkart\",\"weight\":0.05,\"max_size\":256}]"
+}
+
 candidate_args() {
   case "$1" in
     default-init) echo "--init-from $INIT" ;;                      # the default preset from 0.2.1
@@ -61,7 +74,11 @@ candidate_args() {
     # not worse on validation or on whole phone photos, so it is the compact-cpu preset and the
     # long run since step 19,230.
     tile-branch) echo "--fork ${FORK:-runs/curves/recipe-init/fork-point-13000.pt} --set data.scenes.placement.centre_probability=0.75" ;;
-    *) echo "unknown candidate $1 (default-init, default-scratch, skips-init, lowlr-init, skips-scratch, light-branch, centred-branch, roughshift-branch, albedo-branch, zoom-branch, recipe-init, tile-branch)" >&2
+    # Issue 29 item 3 at equal budget: a fork of the long run's committed checkpoint (step 26,633)
+    # with the real-material pool of make data (551 materials, data/pool/; docs/material-pool.md)
+    # beside today's sources, against tile-branch's own steps from the same checkpoint (session 18).
+    pool-branch) echo "--fork ${FORK:-models/checkpoints/long-run.pt} --set data.scenes.placement.centre_probability=0.75 --set data.sources=$(pool_sources)" ;;
+    *) echo "unknown candidate $1 (default-init, default-scratch, skips-init, lowlr-init, skips-scratch, light-branch, centred-branch, roughshift-branch, albedo-branch, zoom-branch, recipe-init, tile-branch, pool-branch)" >&2
        return 1 ;;
   esac
 }
