@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -103,6 +104,44 @@ def test_a_photo_without_the_sheet_is_left_out_and_said_so(sheet_set, tmp_path):
     fit = json.loads((tmp_path / "out" / "m.fit.json").read_text())
     left = [p for p in fit["photos"] if p["excluded"]]
     assert [Path(p["file"]).name for p in left] == ["blank.png"] and "markers found" in left[0]["reason"]
+
+
+def _shoot(maps: torch.Tensor, camera, path: Path, seed: int) -> None:
+    d = np.linalg.norm(camera.camera_mm) / 60.0
+    _save(path, sp.shoot_sheet(maps, default_sheet(), camera, gain=0.8 * math.pi * d * d / 0.85, supersample=1,
+                               generator=torch.Generator().manual_seed(seed)))
+
+
+def test_a_steep_photo_is_left_out_and_said_so(sheet_set, tmp_path):
+    folder, _ = sheet_set
+    h = 330.0
+    cam = np.array([0.0, -h * math.tan(math.radians(52.0)), h])  # 52° from straight above
+    _shoot(_material(), sp.PhoneCamera(sp.look_at(cam, np.zeros(3)), cam, (8.0, 0.0), *SIZE, 65.0),
+           tmp_path / "steep.png", 9)
+    result = _run("capture-set", *sorted(folder.glob("*.png"))[:3], tmp_path / "steep.png", "-o", tmp_path / "out",
+                  "--fov", 65, "--name", "m", "-q")
+    assert result.exit_code == 0, result.output
+    found = re.search(r"steep\.png: left out: shot at (\d+)° from straight above; at most 45°", result.stderr)
+    assert found and abs(int(found.group(1)) - 52) <= 2, result.stderr  # the pose's angle, within its error
+    fit = json.loads((tmp_path / "out" / "m.fit.json").read_text())
+    assert [Path(p["file"]).name for p in fit["photos"] if p["excluded"]] == ["steep.png"]
+
+
+def test_a_photo_far_off_the_others_is_left_out_by_its_residual(sheet_set, tmp_path):
+    # The material moved under the sheet between photos: its residual is far above the others'.
+    folder, cams = sheet_set
+    _shoot(torch.roll(_material(), shifts=(23, 31), dims=(-2, -1)), cams[3], tmp_path / "moved.png", 3)
+    result = _run("capture-set", *sorted(folder.glob("*.png"))[:3], tmp_path / "moved.png", "-o", tmp_path / "out",
+                  "--fov", 65, "--name", "m", "--json")
+    assert result.exit_code == 0, result.output
+    assert "left out: moved.png (re-render residual far above the other photos'" in result.stderr
+    fit = json.loads((tmp_path / "out" / "m.fit.json").read_text())
+    rows = {Path(p["file"]).name: p for p in fit["photos"]}
+    assert rows["moved.png"]["excluded"] and "residual far above" in rows["moved.png"]["reason"]
+    kept = [p["rmse"] for name, p in rows.items() if name != "moved.png"]
+    assert not any(p["excluded"] for name, p in rows.items() if name != "moved.png")
+    # Its residual (with its own best gain) is in the record, and says why: several times the others'.
+    assert rows["moved.png"]["rmse"] > 3 * max(kept)
 
 
 def test_no_usable_photo_is_exit_1_naming_each(tmp_path):
