@@ -162,6 +162,8 @@ class CaptureOptions:
         refine: refine the network's maps against the photo (:mod:`surfacenet_cli.refine`; needs
             torch, the ``[fit]`` extra, and a flash photo). A photo that shows the printed marker
             sheet is fitted as a one-photo ``capture-set`` instead (its maps are the window's).
+        level: level neighbouring tiles against each other before the blend (removes a grid of
+            per-tile levels; :mod:`surfacenet_cli.tiling`); ``None``: the model's advice.
     """
 
     maps: tuple[str, ...] = MAP_NAMES
@@ -179,6 +181,7 @@ class CaptureOptions:
     scales: tuple[int, ...] = (1,)
     light: str = "auto"
     refine: bool = False
+    level: bool | None = None
 
 
 @dataclass(frozen=True)
@@ -670,10 +673,12 @@ def pass_grids(generator: Generator, height: int, width: int, *, maps: Sequence[
 
 def _run_pass(generator: Generator, image: np.ndarray, grid: TileGrid, maps: Sequence[str], *, batch: int,
               flips: int, on_tile: Callable[[int, int], None] | None,
-              light: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None) -> dict[str, np.ndarray]:
+              light: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
+              level: bool = False) -> dict[str, np.ndarray]:
     """One tiled pass over ``image`` (preprocessed in place): ``{map: (H, W, C)}`` as :func:`estimate_maps` returns.
 
-    ``light`` computes a light model's light channels per tile (``tiled_inference``'s ``extra``)."""
+    ``light`` computes a light model's light channels per tile (``tiled_inference``'s ``extra``);
+    ``level`` levels the tiles against each other (``tiled_inference``'s ``level``)."""
     channels, scale, offset = output_affine(generator.contract, maps)
     scale4, offset4 = scale[None, :, None, None], offset[None, :, None, None]
 
@@ -697,7 +702,7 @@ def _run_pass(generator: Generator, image: np.ndarray, grid: TileGrid, maps: Seq
     generator.preprocess(image)
     vector = slice(3, 5) if generator.contract.input.light_channels else None
     stack = tiled_inference(image, grid, flip_averaged(infer, flips, normal, vector), out_channels=len(channels),
-                            batch=batch, on_tile=on_tile, extra=light)
+                            batch=batch, on_tile=on_tile, extra=light, level=level)
     return finish_maps(stack, maps)
 
 
@@ -714,6 +719,7 @@ def estimate_maps(
     scales: Sequence[int] = (1,),
     on_tile: Callable[[int, int], None] | None = None,
     flash: FlashEstimate | str | None = "auto",
+    level: bool | None = None,
 ) -> tuple[dict[str, np.ndarray], TileGrid]:
     """Run the generator over one photo in tiles: the maps, in the conventions.
 
@@ -738,6 +744,9 @@ def estimate_maps(
         flash: for a model with light channels (:mod:`surfacenet_cli.light`), where the photo's
             flash is: ``"auto"`` estimates it (:func:`light.estimate_flash`), ``None`` gives the
             model "light unknown"; ignored by models without them.
+        level: level neighbouring tiles against each other where they overlap before the blend
+            (:mod:`surfacenet_cli.tiling`, *Levelling*), removing a per-tile level grid; every
+            pass. ``None``: the model's advice (``contract.tile_level``).
 
     Returns:
         ``({map: (H, W, C) float32}, grid)``: the maps (views of one channels-first buffer:
@@ -784,14 +793,16 @@ def estimate_maps(
         sy, sx = height / grid.height, width / grid.width
         return lambda rows, cols: light_field(flash, (rows + 0.5) * sy, (cols + 0.5) * sx)
 
+    if level is None:
+        level = generator.contract.tile_level
     out = _run_pass(generator, image, grids[0], maps, batch=batch, flips=flips, on_tile=progress(0),
-                    light=light(grids[0]))
+                    light=light(grids[0]), level=level)
     if len(grids) > 1:
         levels = [out["normal"]]
         done = grids[0].count
         for photo, grid in zip(photos, grids[1:], strict=True):
             levels.append(_run_pass(generator, photo, grid, ("normal",), batch=batch, flips=flips,
-                                    on_tile=progress(done), light=light(grid))["normal"])
+                                    on_tile=progress(done), light=light(grid), level=level)["normal"])
             done += grid.count
         del photos
         blend_normals(levels, wrap=seamless, out=out["normal"])
@@ -847,7 +858,8 @@ def capture_image(
     try:
         model_maps, grid = estimate_maps(generator, image, maps=wanted, tile=options.tile,
                                          overlap=options.overlap, batch=options.batch, seamless=options.seamless,
-                                         flips=options.flips, scales=options.scales, on_tile=on_tile, flash=flash)
+                                         flips=options.flips, scales=options.scales, on_tile=on_tile, flash=flash,
+                                         level=options.level)
     except ModelError as exc:
         raise ModelError(f"{exc} (on {entry.source})") from None
     del image
@@ -878,6 +890,8 @@ def capture_image(
     if len(grids) > 1:
         # Only for multi-scale runs: a default run's files stay byte-identical to earlier versions'.
         metadata["scales"] = ",".join(map(str, options.scales))
+    if (options.level if options.level is not None else generator.contract.tile_level):
+        metadata["level_tiles"] = True  # likewise only when the tiles were levelled
     found = None
     if generator.contract.input.light_channels:
         found = None if flash is None else {k: round(float(v), 2) for k, v in dataclasses.asdict(flash).items()}

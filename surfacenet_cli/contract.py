@@ -17,7 +17,8 @@ JSON object (schema version :data:`SCHEMA_VERSION`)::
                           "normal":    {"channels": [3, 6],  "range": [-1, 1]},
                           "roughness": {"channels": [6, 7],  "range": [0, 1]},
                           "specular":  {"channels": [7, 10], "range": [0, 1]}}},
-      "tile": {"size": 256, "overlap": 64},   # recommended tiling
+      "tile": {"size": 256, "overlap": 64,    # recommended tiling, and (optional)
+               "level": true},                # advises levelling the tiles (tiling.py)
       ...                                     # free-form extras (config, metrics, data)
     }
 
@@ -91,6 +92,7 @@ class ModelContract:
     tile_size: int = 256
     tile_overlap: int = 64
     extras: Mapping[str, Any] = field(default_factory=dict)
+    tile_level: bool = False
 
     @property
     def output_channels(self) -> int:
@@ -121,7 +123,8 @@ class ModelContract:
                         for name, spec in self.maps.items()
                     },
                 },
-                "tile": {"size": self.tile_size, "overlap": self.tile_overlap},
+                "tile": {"size": self.tile_size, "overlap": self.tile_overlap,
+                         **({"level": True} if self.tile_level else {})},
             }
         )
         return json.dumps(doc, sort_keys=True)
@@ -137,6 +140,7 @@ def default_contract(
     tile_overlap: int = 64,
     extras: Mapping[str, Any] | None = None,
     light: str | None = None,
+    tile_level: bool = False,
 ) -> ModelContract:
     """The contract of a generator that outputs the conventional 10-channel stack (and takes the
     light-offset channels after the photo's where ``light`` names their encoding)."""
@@ -157,7 +161,14 @@ def default_contract(
         tile_size=tile_size,
         tile_overlap=tile_overlap,
         extras=dict(extras or {}),
+        tile_level=tile_level,
     )
+
+
+def _flag(value: Any, what: str) -> bool:
+    if not isinstance(value, bool):
+        raise ModelError(f"{what} must be true or false, got {value!r}")
+    return value
 
 
 def _pair(value: Any, what: str) -> tuple[float, float]:
@@ -236,6 +247,7 @@ def parse_contract(text: str | None) -> ModelContract:
             tile_size=int(tile.get("size", 256)),
             tile_overlap=int(tile.get("overlap", 64)),
             extras=extras,
+            tile_level=_flag(tile.get("level", False), "tile level"),
         )
     except ModelError:
         raise

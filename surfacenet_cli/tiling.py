@@ -32,6 +32,20 @@ accumulator is needed because the weights already sum to 1). Peak memory is ther
 input image, the result (``4 * C * H * W`` bytes: 2.7 GB for 8192² x 10 channels) and one batch
 of tiles (``batch * (C_in + C) * tile_h * tile_w * 4`` bytes plus the network's activations).
 
+Levelling (``level=`` of :func:`tiled_inference`). A network that sees one tile at a time may
+put each tile at its own level (one roughness per tile); the cross-fade then turns the
+differences into a grid of ramps. Two neighbouring tiles both computed the pixels of their
+shared ramp, so their disagreement there is measured, not guessed: :func:`overlap_means`
+records each tile's mean over each ramp it shares (per channel), :func:`solve_offsets` finds
+one additive offset per tile and channel that makes neighbours agree in the least-squares
+sense, held towards 0 by a weak prior (:data:`LEVEL_PRIOR`) so that a bias common to all tile
+edges cannot accumulate into a ramp across the photo, and the offsets are blended with the
+tiles' own weights (:func:`offset_field`; adding ``o_k`` to tile ``k`` before the blend is the
+same as adding ``sum_k w_k o_k`` after it, because the blend is linear). What the tiles agree
+on is left alone, so real changes of the material pass; only the tiles' disagreement goes.
+Streaming is kept: a tile contributes ``4 * C`` numbers to the solve, which runs after the last
+tile.
+
 Numpy-only: part of the capture path.
 """
 
@@ -56,8 +70,18 @@ __all__ = [
     "gather_tile",
     "blend_tile",
     "blend_tiles",
+    "LEVEL_PRIOR",
+    "overlap_means",
+    "solve_offsets",
+    "offset_field",
     "tiled_inference",
 ]
+
+#: Weight of the prior ``sum_k |o_k|²`` against each neighbour pair's ``|disagreement|²`` in
+#: :func:`solve_offsets`: a tile's offset is pulled towards 0 as strongly as towards a tenth of
+#: one neighbour, so a disagreement is spread over ``≈ 1 / sqrt(LEVEL_PRIOR) ≈ 3`` tiles at most
+#: and a bias shared by every tile edge cannot integrate into a level ramp across the photo.
+LEVEL_PRIOR = 0.1
 
 
 @dataclass(frozen=True)
@@ -287,6 +311,144 @@ def blend_tiles(tile_outputs: dict[tuple[int, int], np.ndarray], grid: TileGrid)
     return out
 
 
+def _ramp_span(axis: AxisPlan, k: int) -> tuple[int, int] | None:
+    """Image columns ``[a, b)`` of the cross-fade ramp between tiles ``k`` and ``k + 1``, clipped."""
+    lo = axis.starts[k + 1] + axis.band - axis.before
+    hi = axis.starts[k + 1] + axis.overlap - axis.band - axis.before
+    lo, hi = max(lo, 0), min(hi, axis.length)
+    return (lo, hi) if hi > lo else None
+
+
+def _solo_span(axis: AxisPlan, k: int) -> tuple[int, int] | None:
+    """Image positions ``[a, b)`` of tile ``k`` outside its zero-weight bands, clipped."""
+    n = len(axis.starts)
+    lo = axis.starts[k] + (axis.band if k > 0 else 0) - axis.before
+    hi = axis.starts[k] + axis.tile - (axis.band if k < n - 1 else 0) - axis.before
+    lo, hi = max(lo, 0), min(hi, axis.length)
+    return (lo, hi) if hi > lo else None
+
+
+def overlap_means(values: np.ndarray, grid: TileGrid, tile: Tile) -> np.ndarray:
+    """One tile's mean output over each ramp it shares with a neighbour.
+
+    Args:
+        values: ``(C, tile_h, tile_w)`` the tile's output.
+
+    Returns:
+        ``(4, C)`` float64: over the ramp with the tile to the left, right, above, below
+        (``nan`` where there is no such neighbour or the ramp lies outside the image). The
+        region of a pair is the same for both tiles: the ramp's columns (rows) times the rows
+        (columns) the pair shares outside their zero-weight bands.
+    """
+    out = np.full((4, values.shape[0]), np.nan)
+    rows, cols = grid.rows, grid.cols
+
+    def mean(ys: tuple[int, int] | None, xs: tuple[int, int] | None) -> np.ndarray:
+        if ys is None or xs is None:
+            return np.full(values.shape[0], np.nan)
+        y0, x0 = ys[0] + rows.before - tile.y, xs[0] + cols.before - tile.x
+        y1, x1 = ys[1] + rows.before - tile.y, xs[1] + cols.before - tile.x
+        return values[:, y0:y1, x0:x1].mean(axis=(1, 2), dtype=np.float64)
+
+    if tile.col > 0:
+        out[0] = mean(_solo_span(rows, tile.row), _ramp_span(cols, tile.col - 1))
+    if tile.col < len(cols.starts) - 1:
+        out[1] = mean(_solo_span(rows, tile.row), _ramp_span(cols, tile.col))
+    if tile.row > 0:
+        out[2] = mean(_ramp_span(rows, tile.row - 1), _solo_span(cols, tile.col))
+    if tile.row < len(rows.starts) - 1:
+        out[3] = mean(_ramp_span(rows, tile.row), _solo_span(cols, tile.col))
+    return out
+
+
+def solve_offsets(means: np.ndarray, *, prior: float = LEVEL_PRIOR, iterations: int = 500,
+                  tolerance: float = 1e-9) -> np.ndarray:
+    """Per-tile additive offsets that make neighbouring tiles agree on their shared ramps.
+
+    Minimises, per channel, ``sum_pairs (m_a + o_a - m_b - o_b)² + prior * sum_k o_k²`` over
+    the offsets ``o`` (``m_a``, ``m_b``: the two tiles' means over their shared ramp; pairs
+    with a ``nan`` mean are left out) by conjugate gradients on the grid (the normal equations
+    are a screened Poisson equation, symmetric positive definite for ``prior > 0``, with a
+    condition number below ``(8 + prior) / prior`` whatever the grid's size, so it converges in
+    some tens of iterations). With ``prior > 0`` the offsets sum to 0 over the grid: the photo's
+    mean level stays the tiles'. ``tolerance``: stop when the residual's norm is below this
+    fraction of the right-hand side's (per channel).
+
+    Args:
+        means: ``(rows, cols, 4, C)``: :func:`overlap_means` of every tile.
+        prior: weight of the pull towards 0 (:data:`LEVEL_PRIOR`); must be > 0.
+
+    Returns:
+        ``(rows, cols, C)`` float64 offsets.
+    """
+    if prior <= 0:
+        raise ValueError(f"prior must be > 0, got {prior}")
+    means = np.asarray(means, np.float64)
+    # Horizontal pairs (r, c)-(r, c+1): d = m_left's right-ramp mean - m_right's left-ramp mean.
+    dh = means[:, :-1, 1] - means[:, 1:, 0]
+    dv = means[:-1, :, 3] - means[1:, :, 2]
+    wh, wv = np.isfinite(dh).astype(np.float64), np.isfinite(dv).astype(np.float64)
+    dh, dv = np.nan_to_num(dh) * wh, np.nan_to_num(dv) * wv
+
+    def apply(o: np.ndarray) -> np.ndarray:
+        # (L + prior I) o, L the weighted grid Laplacian (pairs' residuals o_a - o_b).
+        out = prior * o
+        gh = wh * (o[:, :-1] - o[:, 1:])
+        gv = wv * (o[:-1] - o[1:])
+        out[:, :-1] += gh
+        out[:, 1:] -= gh
+        out[:-1] += gv
+        out[1:] -= gv
+        return out
+
+    # Right-hand side: -(D^T d), with residual D o + d.
+    b = np.zeros(means.shape[:2] + means.shape[3:])
+    b[:, :-1] -= dh
+    b[:, 1:] += dh
+    b[:-1] -= dv
+    b[1:] += dv
+    o = np.zeros_like(b)
+    r = b.copy()
+    p = r.copy()
+    rr = np.einsum("rkc,rkc->c", r, r)
+    limit = tolerance ** 2 * max(float(np.max(rr)), 1e-300)
+    for _ in range(iterations):
+        if float(np.max(rr)) <= limit:
+            break
+        ap = apply(p)
+        alpha = rr / np.maximum(np.einsum("rkc,rkc->c", p, ap), 1e-300)
+        o += alpha * p
+        r -= alpha * ap
+        rr_new = np.einsum("rkc,rkc->c", r, r)
+        p = r + (rr_new / np.maximum(rr, 1e-300)) * p
+        rr = rr_new
+    return o
+
+
+def _image_weights(axis: AxisPlan) -> np.ndarray:
+    """``(n_tiles, length)`` float32: every tile's blend weight at each image position."""
+    weights = axis_weights(axis)
+    full = np.zeros((len(axis.starts), axis.padded))
+    for k, start in enumerate(axis.starts):
+        full[k, start: start + axis.tile] = weights[k]
+    return full[:, axis.before: axis.before + axis.length].astype(np.float32)
+
+
+def offset_field(out: np.ndarray, grid: TileGrid, offsets: np.ndarray, *, rows_per_step: int = 256) -> None:
+    """Add the blend of per-tile offsets, ``sum_k w_k(y, x) offsets[k]``, to ``out`` (in place).
+
+    Args:
+        out: ``(H, W, C)`` blended image.
+        offsets: ``(rows, cols, C)`` from :func:`solve_offsets`.
+    """
+    wy, wx = _image_weights(grid.rows), _image_weights(grid.cols)
+    # Columns first (rows x W x C is small), then the image rows a band at a time.
+    wide = np.einsum("cx,rcC->rxC", wx, offsets.astype(np.float32))
+    for y0 in range(0, grid.height, rows_per_step):
+        y1 = min(y0 + rows_per_step, grid.height)
+        out[y0:y1] += np.einsum("ry,rxC->yxC", wy[:, y0:y1], wide)
+
+
 def _tile_input(image: np.ndarray, grid: TileGrid, tile: Tile, indices: tuple[np.ndarray, np.ndarray],
                 extra: Callable[[np.ndarray, np.ndarray], np.ndarray] | None) -> np.ndarray:
     """One tile's network input: the photo's channels, then ``extra``'s (see :func:`tiled_inference`)."""
@@ -310,6 +472,7 @@ def tiled_inference(
     batch: int = 1,
     on_tile: Callable[[int, int], None] | None = None,
     extra: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
+    level: bool = False,
 ) -> np.ndarray:
     """Run ``infer`` over the grid's tiles in batches and blend the results.
 
@@ -326,6 +489,9 @@ def tiled_inference(
             ``extra(rows, cols)`` gets the image row and column each tile pixel shows (``(tile_h,)``
             and ``(tile_w,)`` int64, the padding already applied) and returns
             ``(C_extra, tile_h, tile_w)`` float32, appended after the image's channels.
+        level: level the tiles against each other before the blend (every channel; see the
+            module docstring's *Levelling*): one offset per tile and channel from
+            :func:`solve_offsets`, added through :func:`offset_field` after the last tile.
 
     Returns:
         ``(H, W, out_channels)`` float32 blend of the tile outputs (a channels-last view of a
@@ -342,6 +508,7 @@ def tiled_inference(
     # blending them into a (C, H, W) buffer runs over contiguous rows (several times faster).
     out = np.zeros((out_channels, grid.height, grid.width), dtype=np.float32).transpose(1, 2, 0)
     tiles = list(iter_tiles(grid))
+    means = np.full((len(grid.rows.starts), len(grid.cols.starts), 4, out_channels), np.nan) if level else None
     done = 0
     for b0 in range(0, len(tiles), batch):
         chunk = tiles[b0: b0 + batch]
@@ -352,8 +519,12 @@ def tiled_inference(
             raise ValueError(f"inference returned shape {outputs.shape}, expected {expected}")
         for t, values in zip(chunk, outputs, strict=True):
             blend_tile(out, grid, t, values, (row_w[t.row], col_w[t.col]))
+            if means is not None:
+                means[t.row, t.col] = overlap_means(values, grid, t)
         del inputs, outputs
         done += len(chunk)
         if on_tile is not None:
             on_tile(done, len(tiles))
+    if means is not None and grid.count > 1:
+        offset_field(out, grid, solve_offsets(means))
     return out

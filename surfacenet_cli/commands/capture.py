@@ -92,6 +92,10 @@ def _one_line(source: str, message: str) -> str:
               help="Tile side in pixels (default: the model's advice).")
 @click.option("--overlap", type=click.IntRange(min=0), default=None,
               help="Tile overlap in pixels, at most half the tile (default: the model's advice).")
+@click.option("--level-tiles/--no-level-tiles", "level", default=None,
+              help="Level neighbouring tiles against each other where they overlap before blending them: "
+                   "removes a grid of per-tile levels (one roughness per tile) from the maps. Default: the "
+                   "model's advice (on for models exported with --tile-level).")
 @click.option("--batch", type=click.IntRange(min=1), default=1, show_default=True,
               help="Tiles per onnxruntime call.")
 @click.option("--flips", type=click.Choice(["1", "2", "4", "8"]), default="1", show_default=True,
@@ -123,7 +127,8 @@ def _one_line(source: str, message: str) -> str:
               help="Refuse photos with more pixels (default: $SURFACENET_MAX_PIXELS or 16384x16384).")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bars (errors are still printed).")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON record per input on stdout.")
-def capture(paths, output_dir, recursive, maps, workflow, materials, fmt, model, tile, overlap, batch, flips, scales,
+def capture(paths, output_dir, recursive, maps, workflow, materials, fmt, model, tile, overlap, level, batch, flips,
+            scales,
             light, refine, skip_existing, shard, threads, seamless, normal_convention, max_pixels, quiet,
             as_json) -> None:
     """Estimate diffuse, normal, roughness and specular maps from photos of flat surfaces.
@@ -175,7 +180,7 @@ def capture(paths, output_dir, recursive, maps, workflow, materials, fmt, model,
     options = CaptureOptions(maps=select_maps(maps, workflow), fmt=fmt, output_dir=output_dir, tile=tile, overlap=overlap,
                              batch=batch, flips=int(flips), seamless=seamless, normal_convention=normal_convention,
                              max_pixels=max_pixels, skip_existing=skip_existing, materials=materials, scales=scales,
-                             light=light, refine=refine)
+                             light=light, refine=refine, level=level)
     try:
         check_options(options)
     except InputError as exc:

@@ -25,14 +25,17 @@ __all__ = ["export"]
                    "checkpoint has trained at].")
 @click.option("--tile-overlap", type=click.IntRange(min=0), default=None,
               help="Tile overlap advised to capture [default: 64, or a quarter of a tile of 128 or less].")
+@click.option("--tile-level", is_flag=True,
+              help="Advise capture to level the tiles against each other (capture --level-tiles), for a model "
+                   "whose tiles sit at their own levels: scripts/tile_grid.py measures whether they do.")
 @click.option("--calibration", type=click.Choice(["procedural", "random"]), default="procedural", show_default=True,
               help="int8 calibration inputs: rendered procedural materials, or noise.")
 @click.option("--calibration-count", type=click.IntRange(min=1), default=8, show_default=True)
 @click.option("--threads", type=click.IntRange(min=0), default=0, help="CPU threads (0: all).")
 @click.option("-q", "--quiet", is_flag=True, help="No progress messages.")
 def export(checkpoint: Path, output: Path, quantize: str | None, name: str | None, model_version: str | None,
-           opset: int, exporter: str, tile_size: int | None, tile_overlap: int | None, calibration: str,
-           calibration_count: int, threads: int, quiet: bool) -> None:
+           opset: int, exporter: str, tile_size: int | None, tile_overlap: int | None, tile_level: bool,
+           calibration: str, calibration_count: int, threads: int, quiet: bool) -> None:
     """Export CHECKPOINT's generator to an ONNX file that `surfacenet capture` runs.
 
     The graph takes any batch and any height and width that are multiples of 8. Before anything
@@ -66,7 +69,8 @@ def export(checkpoint: Path, output: Path, quantize: str | None, name: str | Non
     try:
         report = export_onnx(checkpoint, output, name=name, version=model_version, opset=opset, exporter=exporter,
                              quantize=quantize, calibration=calibration, calibration_count=calibration_count,
-                             tile_size=tile_size, tile_overlap=tile_overlap, threads=threads or None,
+                             tile_size=tile_size, tile_overlap=tile_overlap, tile_level=tile_level,
+                             threads=threads or None,
                              progress=progress)
     except SurfaceNetError as exc:
         click.echo(f"error: {exc}", err=True)
@@ -75,7 +79,8 @@ def export(checkpoint: Path, output: Path, quantize: str | None, name: str | Non
                        for k, v in report.parity.items())
     line = (f"{report.path}: {report.contract.name} {report.contract.version}, {report.parameters / 1e6:.2f} M params, "
             f"{report.gflops:.1f} GFLOPs/256², opset {report.opset}, {report.size_bytes / 2**20:.1f} MiB, "
-            f"tiles {report.contract.tile_size}/{report.contract.tile_overlap}; "
+            f"tiles {report.contract.tile_size}/{report.contract.tile_overlap}"
+            f"{' levelled' if report.contract.tile_level else ''}; "
             f"fp32 parity, error vs float64 (onnx/PyTorch fp32): {parity}")
     if report.quantized:
         q = ", ".join(f"{k} {v['max_abs_diff']:.1e}" for k, v in report.quantized.items())

@@ -273,6 +273,7 @@ def model_contract(
     tile_size: int = 256,
     tile_overlap: int = 64,
     export: Mapping[str, Any] | None = None,
+    tile_level: bool = False,
 ) -> ModelContract:
     """The contract and extras for ``gen`` trained as ``checkpoint`` says."""
     config = checkpoint.get("config") or {}
@@ -306,6 +307,7 @@ def model_contract(
         tile_size=tile_size,
         tile_overlap=tile_overlap,
         extras=_jsonable(extras),
+        tile_level=tile_level,
     )
 
 
@@ -476,6 +478,7 @@ def export_onnx(
     calibration_size: int = 256,
     tile_size: int | None = None,
     tile_overlap: int | None = None,
+    tile_level: bool = False,
     verify_shapes: Sequence[tuple[int, int, int]] = VERIFY_SHAPES,
     parity_rule: ParityRule = PARITY_RULE,
     threads: int | None = None,
@@ -495,6 +498,8 @@ def export_onnx(
             renders or ``random`` noise), how many, and their side.
         tile_size, tile_overlap: tiling advice written into the contract (None: the checkpoint's
             :func:`trained_tile`; an overlap left None with a given size: :func:`default_overlap`).
+        tile_level: advise capture to level the tiles against each other (``tile.level`` of the
+            contract; :mod:`surfacenet_cli.tiling`), for a model whose tiles sit at their own levels.
         verify_shapes: ``(batch, height, width)`` inputs of the parity check (multiples of 8).
         parity_rule: when the float32 graph counts as the PyTorch model (:class:`ParityRule`).
         progress: called with a short stage description before each stage.
@@ -595,7 +600,7 @@ def export_onnx(
             }
             final = tmp_q
         contract = model_contract(ckpt, gen, name=name, version=version, tile_size=tile_size,
-                                  tile_overlap=tile_overlap, export=export_info)
+                                  tile_overlap=tile_overlap, export=export_info, tile_level=tile_level)
         doc = (f"{contract.name} {contract.version}: photo (B,3,H,W) sRGB in [-1,1], H and W multiples of 8 -> "
                f"maps (B,10,H,W) diffuse|normal|roughness|specular. Metadata key '{METADATA_KEY}' has the contract.")
         _write_metadata(final, contract, doc)

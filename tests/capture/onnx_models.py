@@ -28,11 +28,12 @@ LOCAL_B = np.random.default_rng(8).uniform(-0.5, 0.5, size=10).astype(np.float32
 
 def contract_json(*, map_range: tuple[float, float] | None = None, input_name: str = "image",
                   output_name: str = "maps", encoding: str = "srgb", multiple_of: int = 1,
-                  tile: int = 64, overlap: int = 16, light: str | None = None) -> str:
+                  tile: int = 64, overlap: int = 16, light: str | None = None, level: bool = False) -> str:
     """Metadata JSON; ``map_range`` overrides every map's output range (e.g. (0, 1) after a sigmoid);
-    ``light``: the light-channel encoding of the input (6 channels), or None (3)."""
+    ``light``: the light-channel encoding of the input (6 channels), or None (3); ``level``: the
+    tile advice's levelling."""
     contract = default_contract(name="test-model", version="1", input_name=input_name, output_name=output_name,
-                                tile_size=tile, tile_overlap=overlap, light=light)
+                                tile_size=tile, tile_overlap=overlap, light=light, tile_level=level)
     doc = json.loads(contract.to_json())
     doc["input"]["encoding"] = encoding
     doc["input"]["multiple_of"] = multiple_of
@@ -93,6 +94,27 @@ def local_generator(path: Path, **kwargs) -> Path:
     """Per-pixel generator: ``sigmoid(LOCAL_W @ x + LOCAL_B)``, every map's range declared as [0, 1]."""
     kwargs.setdefault("metadata", contract_json(map_range=(0.0, 1.0)))
     return conv_generator(path, LOCAL_W[:, :, None, None], LOCAL_B, activation="Sigmoid", **kwargs)
+
+
+#: Weight of the tile mean in :func:`tile_mean_generator`.
+TILE_MEAN_W = np.random.default_rng(9).uniform(-3.0, 3.0, size=(10, 3)).astype(np.float32)
+
+
+def tile_mean_generator(path: Path, **kwargs) -> Path:
+    """A generator that sets each tile's level from the whole tile, as image pooling does:
+    ``sigmoid(LOCAL_W @ x + LOCAL_B + TILE_MEAN_W @ mean_over_the_input(x))``, so the tiles of
+    one photo sit at different levels wherever the photo's mean changes from tile to tile."""
+    metadata = kwargs.pop("metadata", contract_json(map_range=(0.0, 1.0)))
+    x = helper.make_tensor_value_info("image", TensorProto.FLOAT, ["N", 3, "H", "W"])
+    y = helper.make_tensor_value_info("maps", TensorProto.FLOAT, ["N", 10, "H", "W"])
+    inits = [numpy_helper.from_array(LOCAL_W[:, :, None, None], "W"), numpy_helper.from_array(LOCAL_B, "B"),
+             numpy_helper.from_array(TILE_MEAN_W[:, :, None, None], "V")]
+    nodes = [helper.make_node("Conv", ["image", "W", "B"], ["local"], kernel_shape=[1, 1]),
+             helper.make_node("GlobalAveragePool", ["image"], ["mean"]),
+             helper.make_node("Conv", ["mean", "V"], ["level"], kernel_shape=[1, 1]),
+             helper.make_node("Add", ["local", "level"], ["pre"]),
+             helper.make_node("Sigmoid", ["pre"], ["maps"])]
+    return _save(path, nodes, [x], [y], inits, metadata)
 
 
 def local_reference(model_input: np.ndarray) -> np.ndarray:
@@ -167,5 +189,5 @@ def shifted_contract_json() -> str:
 __all__ = [
     "LOCAL_W", "LOCAL_B", "contract_json", "conv_generator", "local_generator", "local_reference",
     "blur_weight", "blur_generator", "circular_box_blur", "polynomial_generator", "wrong_channels_generator",
-    "shifted_contract_json",
+    "shifted_contract_json", "TILE_MEAN_W", "tile_mean_generator",
 ]

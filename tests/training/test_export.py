@@ -183,11 +183,12 @@ def test_cli_export_and_errors(checkpoint, tmp_path):
     out = tmp_path / "cli.onnx"
     result = runner.invoke(main, ["export", str(checkpoint[0]), "-o", str(out), "--name", "cli-model",
                                   "--model-version", "9.9", "--tile-size", "128", "--tile-overlap", "32", "-q",
-                                  "--threads", "1"])
+                                  "--threads", "1", "--tile-level"])
     assert result.exit_code == 0, result.output
-    assert "fp32 parity" in result.output
+    assert "fp32 parity" in result.output and "tiles 128/32 levelled" in result.output
     contract = parse_contract(_meta(out)[METADATA_KEY])
     assert (contract.name, contract.version, contract.tile_size, contract.tile_overlap) == ("cli-model", "9.9", 128, 32)
+    assert contract.tile_level
     (tmp_path / "junk.pt").write_bytes(b"junk")
     result = runner.invoke(main, ["export", str(tmp_path / "junk.pt"), "-o", str(tmp_path / "x.onnx")])
     assert result.exit_code == 1
