@@ -331,3 +331,22 @@ def test_eval_lighting_all_adds_whole_phone_photos_of_the_laid_out_materials(tmp
             assert mine["baseline"][key] == pytest.approx(theirs["baseline"][key], rel=1e-5)
     # Bars exist for flash and natural light only.
     assert {b["lighting"] for b in doc["bars"]} == {"flash", "natural"}
+
+
+def test_the_ship_rule_reads_what_eval_json_out_writes(tmp_path):
+    from surfacenet_cli.training.ship_rule import ship_decision
+
+    make_strips(tmp_path / "strips")
+    model = constant_model(tmp_path / "tiny.onnx")
+    out = tmp_path / "e.json"
+    result = run(["eval", "--model", str(model), "--data", str(tmp_path / "strips"), "--lighting", "both",
+                  "--json-out", str(out), "--no-msssim", "-q"])
+    assert result.exit_code == 0, result.output
+    doc = json.loads(out.read_text())
+    means = {r["lighting"]: r["summary"]["all"]["model"] for r in doc["results"]}
+    decision = ship_decision(out, out)
+    assert len(decision.checks) == 11
+    assert all(c.candidate == c.baseline == means[c.lighting][c.metric] for c in decision.checks)
+    # Against itself: the renderings and the normal correlation are not better, the maps within 5 %.
+    assert {(c.lighting, c.metric) for c in decision.failed} == {
+        ("flash", "rendering"), ("natural", "rendering"), ("flash", "normal_corr")}
