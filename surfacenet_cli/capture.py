@@ -678,7 +678,9 @@ def _run_pass(generator: Generator, image: np.ndarray, grid: TileGrid, maps: Seq
     """One tiled pass over ``image`` (preprocessed in place): ``{map: (H, W, C)}`` as :func:`estimate_maps` returns.
 
     ``light`` computes a light model's light channels per tile (``tiled_inference``'s ``extra``);
-    ``level`` levels the tiles against each other (``tiled_inference``'s ``level``)."""
+    ``level`` levels the tiles against each other (``tiled_inference``'s ``level``), every map's
+    channels but the normals': levelled normals came out slightly worse on flat materials (per-tile
+    tilts where there were none), and the network's normals showed no tile grid to remove."""
     channels, scale, offset = output_affine(generator.contract, maps)
     scale4, offset4 = scale[None, :, None, None], offset[None, :, None, None]
 
@@ -702,7 +704,9 @@ def _run_pass(generator: Generator, image: np.ndarray, grid: TileGrid, maps: Seq
     generator.preprocess(image)
     vector = slice(3, 5) if generator.contract.input.light_channels else None
     stack = tiled_inference(image, grid, flip_averaged(infer, flips, normal, vector), out_channels=len(channels),
-                            batch=batch, on_tile=on_tile, extra=light, level=level)
+                            batch=batch, on_tile=on_tile, extra=light,
+                            level=[c for c in range(len(channels)) if normal is None or not normal.start <= c < normal.stop]
+                            if level else False)
     return finish_maps(stack, maps)
 
 
@@ -745,8 +749,9 @@ def estimate_maps(
             flash is: ``"auto"`` estimates it (:func:`light.estimate_flash`), ``None`` gives the
             model "light unknown"; ignored by models without them.
         level: level neighbouring tiles against each other where they overlap before the blend
-            (:mod:`surfacenet_cli.tiling`, *Levelling*), removing a per-tile level grid; every
-            pass. ``None``: the model's advice (``contract.tile_level``).
+            (:mod:`surfacenet_cli.tiling`, *Levelling*), removing a per-tile level grid from the
+            diffuse, roughness and specular maps (not the normals); ``None``: the model's advice
+            (``contract.tile_level``).
 
     Returns:
         ``({map: (H, W, C) float32}, grid)``: the maps (views of one channels-first buffer:

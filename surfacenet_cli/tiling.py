@@ -52,7 +52,7 @@ Numpy-only: part of the capture path.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -472,7 +472,7 @@ def tiled_inference(
     batch: int = 1,
     on_tile: Callable[[int, int], None] | None = None,
     extra: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
-    level: bool = False,
+    level: bool | Sequence[int] = False,
 ) -> np.ndarray:
     """Run ``infer`` over the grid's tiles in batches and blend the results.
 
@@ -489,9 +489,10 @@ def tiled_inference(
             ``extra(rows, cols)`` gets the image row and column each tile pixel shows (``(tile_h,)``
             and ``(tile_w,)`` int64, the padding already applied) and returns
             ``(C_extra, tile_h, tile_w)`` float32, appended after the image's channels.
-        level: level the tiles against each other before the blend (every channel; see the
-            module docstring's *Levelling*): one offset per tile and channel from
-            :func:`solve_offsets`, added through :func:`offset_field` after the last tile.
+        level: level the tiles against each other before the blend (see the module docstring's
+            *Levelling*): one offset per tile and channel from :func:`solve_offsets`, added
+            through :func:`offset_field` after the last tile. ``True``: every channel; a sequence:
+            those output channels only (the others are blended as they are).
 
     Returns:
         ``(H, W, out_channels)`` float32 blend of the tile outputs (a channels-last view of a
@@ -526,5 +527,10 @@ def tiled_inference(
         if on_tile is not None:
             on_tile(done, len(tiles))
     if means is not None and grid.count > 1:
-        offset_field(out, grid, solve_offsets(means))
+        offsets = solve_offsets(means)
+        if level is not True:
+            keep = np.zeros(out_channels, bool)
+            keep[list(level)] = True
+            offsets[..., ~keep] = 0.0
+        offset_field(out, grid, offsets)
     return out

@@ -157,6 +157,23 @@ def test_capture_levels_a_model_whose_tiles_sit_at_their_own_level(tmp_path):
     assert grid.count > 4
     for name in ("diffuse", "roughness", "specular"):
         assert seam_steps(levelled[name], grid).ratio < 0.5 * seam_steps(raw[name], grid).ratio
+    np.testing.assert_array_equal(levelled["normal"], raw["normal"])  # normals are not levelled
+
+
+def test_level_can_pick_channels():
+    truth = np.concatenate([0.5 + 0.1 * _smooth((400, 500), 40, 0)] * 2, axis=-1)
+    grid = plan_tiles(400, 500, tile=128, overlap=32, multiple_of=8)
+
+    def run(level):
+        offsets = {}
+        infer = _offset_tiler(offsets, 1)
+        return tiled_inference(truth, grid, lambda b: np.concatenate([infer(b[:, [0, 2, 3]]), infer(b[:, [1, 2, 3]])],
+                                                                     axis=1),
+                               out_channels=2, extra=_position, level=level)
+
+    raw, both, first = run(False), run(True), run([0])
+    np.testing.assert_allclose(first[..., 0], both[..., 0], atol=1e-6)
+    np.testing.assert_array_equal(first[..., 1], raw[..., 1])
 
 
 def test_capture_follows_the_models_advice(tmp_path):
