@@ -86,7 +86,8 @@ candidate_args() {
 # The long run's slim checkpoint and its validation records, committed at the end of each session
 # (scripts/save_long_run.sh) so that a machine without runs/ resumes it and keeps its curve
 # (session 15 found runs/ gone and a 613 k-sample lineage with it).
-LONG_RUN=${LONG_RUN:-tile-branch}
+# pool-branch since session 18 (it beat tile-branch at equal budget; docs/training-log.md).
+LONG_RUN=${LONG_RUN:-pool-branch}
 LONG_RUN_CHECKPOINT=${LONG_RUN_CHECKPOINT:-models/checkpoints/long-run.pt}
 LONG_RUN_VALIDATION=${LONG_RUN_CHECKPOINT%.pt}.validation.jsonl
 
@@ -99,8 +100,12 @@ for name in "$@"; do
     if [ -f "$LONG_RUN_VALIDATION" ] && [ ! -f "$out/metrics.jsonl" ]; then
       cp "$LONG_RUN_VALIDATION" "$out/metrics.jsonl"
     fi
+    # The pool's folders are absolute paths in the checkpoint's config: name this checkout's again
+    # (make data builds them).
+    pool=()
+    if [ "$name" = pool-branch ]; then pool=(--set "data.sources=$(pool_sources)"); fi
     # shellcheck disable=SC2206
-    cmd=("$BIN/surfacenet" train --resume "$LONG_RUN_CHECKPOINT" -o "$out" -q ${RESUME_ARGS:-})
+    cmd=("$BIN/surfacenet" train --resume "$LONG_RUN_CHECKPOINT" -o "$out" -q "${pool[@]}" ${RESUME_ARGS:-})
   elif [ -f "$out/last.pt" ]; then
     # RESUME_ARGS (e.g. "--set checkpoint.weights_every=2000") changes a resumed run's config;
     # the change stays in its checkpoints.
