@@ -15,6 +15,16 @@ roughness, specular), under     worse)
 flash and under natural light
 ==============================  =====================================================
 
+and, where both files have the whole phone photos (``--lighting all``, as ``make eval`` runs it):
+
+==============================  =====================================================
+phone rendering RMSE            candidate < baseline
+==============================  =====================================================
+
+The crops' flash and natural numbers alone once passed a model that rendered whole phone photos,
+the nearest the validation comes to what users shoot, worse than the shipped one
+(docs/training-log.md, session 18): where they were measured, those must not get worse either.
+
 The renderings and the normal correlation are what a user sees (the material relit, the relief);
 the maps may trade a little against each other. The normal correlation is flash's, as in the
 quality bars (:data:`~surfacenet_cli.training.evaluation.QUALITY_BARS`) and the training
@@ -38,6 +48,7 @@ from ..errors import SurfaceNetError
 __all__ = [
     "MAP_TOLERANCE",
     "SHIP_RULE",
+    "WHERE_MEASURED",
     "ShipRuleError",
     "Check",
     "Decision",
@@ -57,6 +68,9 @@ SHIP_RULE: tuple[tuple[str, str, str], ...] = (
     ("flash", "normal_corr", "higher"),
     *((lighting, name, "within") for lighting in ("flash", "natural") for name in MAP_NAMES),
 )
+
+#: Checks made where both eval files have the lighting (``surfacenet eval --lighting all``).
+WHERE_MEASURED: tuple[tuple[str, str, str], ...] = (("phone", "rendering", "lower"),)
 
 #: The fields of an eval file that must agree between candidate and baseline.
 _PROTOCOL_KEYS = ("split", "subset", "seed", "size")
@@ -112,12 +126,15 @@ class Decision:
 
     Attributes:
         candidate, baseline: the eval files compared (their model names where they have one).
-        checks: one :class:`Check` per rule entry.
+        checks: one :class:`Check` per rule entry (and per :data:`WHERE_MEASURED` entry both
+            files have).
+        not_measured: the :data:`WHERE_MEASURED` checks left out, one file lacking the lighting.
     """
 
     candidate: str
     baseline: str
     checks: tuple[Check, ...]
+    not_measured: tuple[str, ...] = ()
 
     @property
     def ship(self) -> bool:
@@ -136,6 +153,8 @@ class Decision:
             ratio = "-" if math.isnan(c.ratio) else f"{c.ratio:.3f}"
             lines.append(f"  {c.label:<28}{c.candidate:>10.4f}{c.baseline:>10.4f}{ratio:>8}  {c.requirement:<20}"
                          f"{'pass' if c.passed else 'FAIL'}")
+        for label in self.not_measured:
+            lines.append(f"  {label}: not checked (not in both files; evaluate with --lighting all)")
         if self.ship:
             lines.append("SHIP: every check passed")
         else:
@@ -175,7 +194,8 @@ def read_eval_means(path: str | os.PathLike) -> tuple[dict, dict[str, dict[str, 
     protocol = {key: doc.get(key) for key in _PROTOCOL_KEYS}
     protocol["model_name"] = doc.get("model_name") or doc.get("model") or doc.get("predictions")
     means: dict[str, dict[str, float]] = {}
-    for lighting, metric, _ in SHIP_RULE:
+    optional = [entry for entry in WHERE_MEASURED if entry[0] in by_lighting]
+    for lighting, metric, _ in (*SHIP_RULE, *optional):
         if lighting not in by_lighting:
             raise ShipRuleError(f"{path}: no result with lighting '{lighting}' (evaluate with --lighting both or all)")
         result = by_lighting[lighting]
@@ -218,9 +238,13 @@ def ship_decision(candidate: str | os.PathLike, baseline: str | os.PathLike) -> 
             else:
                 what = f"{key} differs ({cand_protocol.get(key)!r} against {base_protocol[key]!r})"
             raise ShipRuleError(f"{candidate} and {baseline} were not measured the same way: the {what}")
+    both = [e for e in WHERE_MEASURED if e[1] in cand.get(e[0], {}) and e[1] in base.get(e[0], {})]
     checks = tuple(Check(lighting, metric, kind, cand[lighting][metric], base[lighting][metric])
-                   for lighting, metric, kind in SHIP_RULE)
-    return Decision(candidate=_name(candidate, cand_protocol), baseline=_name(baseline, base_protocol), checks=checks)
+                   for lighting, metric, kind in (*SHIP_RULE, *both))
+    missing = tuple(Check(lighting, metric, kind, math.nan, math.nan).label
+                    for lighting, metric, kind in WHERE_MEASURED if (lighting, metric, kind) not in both)
+    return Decision(candidate=_name(candidate, cand_protocol), baseline=_name(baseline, base_protocol), checks=checks,
+                    not_measured=missing)
 
 
 def _name(path, protocol: dict) -> str:

@@ -22,6 +22,8 @@ BASELINE = {
               "normal_corr": 0.020},
     "natural": {"diffuse": 0.090, "normal": 0.045, "roughness": 0.174, "specular": 0.043, "rendering": 0.134,
                 "normal_corr": 0.015},
+    "phone": {"diffuse": 0.110, "normal": 0.044, "roughness": 0.174, "specular": 0.045, "rendering": 0.155,
+              "normal_corr": 0.028},
 }
 
 
@@ -33,11 +35,12 @@ def better_everywhere() -> dict:
     return means
 
 
-def eval_doc(means: dict, *, seed: int = 0, names=("1_a", "2_b")) -> dict:
+def eval_doc(means: dict, *, seed: int = 0, names=("1_a", "2_b"),
+             lightings=("flash", "natural", "phone")) -> dict:
     """What ``surfacenet eval --lighting all --json-out`` writes, with only the numbers that matter
-    filled in (per-sample rows carry the same values; phone has no role in the rule)."""
+    filled in (per-sample rows carry the same values)."""
     results = []
-    for lighting in ("flash", "natural", "phone"):
+    for lighting in lightings:
         model = {**means.get(lighting, means["natural"]), "msssim_diffuse": None}
         rows = [{"name": n, "group": "des19", "model": model, "baseline": model} for n in names]
         results.append({"lighting": lighting, "samples": rows, "skipped": [],
@@ -72,7 +75,7 @@ def test_the_rule_has_the_eleven_checks_of_issue_29():
 def test_a_candidate_better_everywhere_ships(tmp_path, baseline_file):
     decision = decide(tmp_path, baseline_file, better_everywhere())
     assert decision.ship and decision.failed == ()
-    assert len(decision.checks) == 11
+    assert len(decision.checks) == 12  # the 11 of the rule, and whole phone photos' rendering
     rough = next(c for c in decision.checks if (c.lighting, c.metric) == ("natural", "roughness"))
     assert (rough.candidate, rough.baseline) == (pytest.approx(0.174 * 0.9), 0.174)
     assert rough.ratio == pytest.approx(0.9) and rough.passed
@@ -190,7 +193,7 @@ def test_the_script_prints_the_table_and_exits_0_to_ship_1_not(tmp_path, baselin
     good = write(tmp_path / "good.json", eval_doc(better_everywhere()))
     assert script.main([str(good), str(baseline_file)]) == 0
     out = capsys.readouterr().out
-    assert sum(line.endswith(" pass") for line in out.splitlines()) == 11 and "SHIP: every check passed" in out
+    assert sum(line.endswith(" pass") for line in out.splitlines()) == 12 and "SHIP: every check passed" in out
 
     means = better_everywhere()
     means["natural"]["specular"] = 0.05
@@ -214,4 +217,25 @@ def test_the_script_runs_without_torch(tmp_path, baseline_file):
                             capture_output=True, text=True, check=False)
     assert result.stderr.splitlines()[-1] == "torch imported: False", result.stderr
     assert result.returncode == 1  # equal renderings and correlation do not ship
-    assert "DO NOT SHIP: 3 check(s) failed" in result.stdout
+    assert "DO NOT SHIP: 4 check(s) failed" in result.stdout  # the three renderings, the correlation
+
+
+def test_whole_phone_photos_rendered_worse_fail_where_both_files_have_them(tmp_path, baseline_file):
+    means = better_everywhere()
+    means["phone"]["rendering"] = BASELINE["phone"]["rendering"] * 1.03  # session 18's pool-branch: 0.160 vs 0.155
+    decision = decide(tmp_path, baseline_file, means)
+    assert not decision.ship
+    assert [c.label for c in decision.failed] == ["phone rendering RMSE"]
+    # The phone photos' maps play no part: only what the user sees of them.
+    means = better_everywhere()
+    means["phone"]["diffuse"] *= 2.0
+    assert decide(tmp_path, baseline_file, means).ship
+
+
+def test_without_phone_photos_in_both_files_that_check_is_said_to_be_left_out(tmp_path):
+    baseline = write(tmp_path / "baseline.json", eval_doc(BASELINE, lightings=("flash", "natural")))
+    candidate = write(tmp_path / "candidate.json", eval_doc(better_everywhere()))
+    decision = ship_decision(candidate, baseline)
+    assert decision.ship and decision.not_measured == ("phone rendering RMSE",)
+    assert "phone rendering RMSE: not checked" in decision.format_table()
+    assert all(c.lighting != "phone" for c in decision.checks)
