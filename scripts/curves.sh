@@ -86,8 +86,8 @@ candidate_args() {
 # The long run's slim checkpoint and its validation records, committed at the end of each session
 # (scripts/save_long_run.sh) so that a machine without runs/ resumes it and keeps its curve
 # (session 15 found runs/ gone and a 613 k-sample lineage with it).
-# pool-branch since session 18 (it beat tile-branch at equal budget; docs/training-log.md).
-LONG_RUN=${LONG_RUN:-pool-branch}
+# tile-branch: session 18's pool-branch rendered whole phone photos worse (docs/training-log.md).
+LONG_RUN=${LONG_RUN:-tile-branch}
 LONG_RUN_CHECKPOINT=${LONG_RUN_CHECKPOINT:-models/checkpoints/long-run.pt}
 LONG_RUN_VALIDATION=${LONG_RUN_CHECKPOINT%.pt}.validation.jsonl
 

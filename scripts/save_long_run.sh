@@ -3,13 +3,13 @@
 # (weights with the weight average folded in, step, schedule, data stream; no Adam moments) and
 # its validation records, replacing the previous session's files.
 #
-#   scripts/save_long_run.sh [RUN_DIR]        # relative to the repository; default runs/curves/pool-branch
+#   scripts/save_long_run.sh [RUN_DIR]        # relative to the repository; default runs/curves/tile-branch
 #
-# A machine without runs/ then resumes it: `scripts/curves.sh SECONDS pool-branch` (after `make data`).
+# A machine without runs/ then resumes it: `scripts/curves.sh SECONDS tile-branch`.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=${BIN:-.venv/bin}
-run=${1:-runs/curves/${LONG_RUN:-pool-branch}}
+run=${1:-runs/curves/${LONG_RUN:-tile-branch}}
 target=${LONG_RUN_CHECKPOINT:-models/checkpoints/long-run.pt}
 validation=${target%.pt}.validation.jsonl
 "$BIN/python" scripts/slim_checkpoint.py "$run/last.pt" "$target"
