@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from .errors import InputError, ToolMissingError
+from .json_files import read_json
 
 __all__ = [
     "SHEET_FORMAT",
@@ -212,14 +213,7 @@ def read_sheet(path: str | Path) -> SheetGeometry:
         InputError: unreadable, or a field missing or wrong (the message names it).
     """
     path = Path(path)
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path}: cannot read ({exc})") from None
-    except json.JSONDecodeError as exc:
-        raise InputError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
+    doc = read_json(path, "the sheet file")
     if not isinstance(doc, dict):
         raise InputError(f"{path}: a sheet file is a JSON object with dictionary, window and markers")
     cv2 = require_cv2()

@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from .errors import InputError
+from .json_files import read_json
 
 __all__ = [
     "CAMERAS_FILE",
@@ -150,14 +151,7 @@ def read_cameras_json(path: str | Path) -> tuple[float, list[CameraEntry]]:
             (``photos[2].camera_cm``) and why.
     """
     path = Path(path)
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path}: cannot read ({exc})") from None
-    except json.JSONDecodeError as exc:
-        raise InputError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno}, column {exc.colno})") from None
+    doc = read_json(path, "cameras.json")
     if not isinstance(doc, dict):
         raise InputError(f"{path}: must be a JSON object with size_cm and photos")
     unknown = sorted(set(doc) - _TOP_KEYS)

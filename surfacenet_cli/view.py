@@ -71,6 +71,7 @@ from . import __version__
 from .colorspace import REC709_LUMA
 from .errors import ImageReadError, InputError, ToolMissingError
 from .io import atomic_write, read_image, read_map, read_metadata
+from .json_files import read_json
 
 __all__ = [
     "TONE_MAPPING",
@@ -204,19 +205,6 @@ def parse_flash(text: str) -> dict[str, float] | None:
     return values
 
 
-def _load_json(path: Path, what: str) -> Any:
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path}: cannot read {what} ({getattr(exc, 'strerror', None) or exc})") from None
-    try:
-        return json.loads(text)
-    except ValueError as exc:
-        raise InputError(f"{path}: not valid JSON ({getattr(exc, 'msg', exc)}, line {getattr(exc, 'lineno', '?')})") from None
-
-
 def _number(value: Any) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
@@ -254,7 +242,7 @@ def read_fit(path: str | os.PathLike) -> tuple[float, list[dict[str, Any]]]:
             the file and the key (``photos[2].camera_cm``).
     """
     path = Path(path)
-    doc = _load_json(path, "the capture-set record")
+    doc = read_json(path, "the capture-set record")
     if not isinstance(doc, dict):
         raise InputError(f"{path}: not a capture-set record (expected a JSON object)")
     size_cm = doc.get("size_cm")
@@ -330,7 +318,7 @@ def read_gltf_maps(path: str | os.PathLike) -> dict[str, Path]:
             message names the file.
     """
     gltf = Path(path)
-    doc = _load_json(gltf, "the glTF file")
+    doc = read_json(gltf, "the glTF file")
     generator = doc.get("asset", {}).get("generator") if isinstance(doc, dict) else None
     if not isinstance(doc, dict) or not isinstance(doc.get("asset"), dict):
         raise InputError(f"{gltf}: not a glTF file (no asset object)")
